@@ -1,0 +1,85 @@
+"""Published reference scores per game, and how a measured score compares with them."""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import dataclass
+from functools import cache
+from importlib import resources
+
+from atari_dqn.games import display_name
+
+BASELINES = "57-game no-op baselines"
+
+
+@dataclass(frozen=True)
+class ReferenceScores:
+    """One game's row of `data/atari_scores.csv` (see `data/SOURCES.md`); None where the source has no score."""
+
+    game: str
+    random: float
+    human: float
+    dqn_nature_mean: float | None
+    dqn_nature_std: float | None
+    ddqn: float | None
+    prioritized_ddqn: float | None
+    dueling_ddqn: float | None
+    c51: float | None
+    rainbow: float | None
+
+
+def _optional(cell: str) -> float | None:
+    return float(cell) if cell.strip() else None
+
+
+def _parse(row: dict[str, str]) -> ReferenceScores:
+    return ReferenceScores(
+        game=row["game"],
+        random=float(row["random"]),
+        human=float(row["human"]),
+        dqn_nature_mean=_optional(row["dqn_nature_mean"]),
+        dqn_nature_std=_optional(row["dqn_nature_std"]),
+        ddqn=_optional(row["ddqn"]),
+        prioritized_ddqn=_optional(row["prioritized_ddqn"]),
+        dueling_ddqn=_optional(row["dueling_ddqn"]),
+        c51=_optional(row["c51"]),
+        rainbow=_optional(row["rainbow"]),
+    )
+
+
+@cache
+def _table() -> dict[str, ReferenceScores]:
+    path = resources.files("atari_dqn").joinpath("data", "atari_scores.csv")
+    with path.open(encoding="utf-8", newline="") as file:
+        return {row["game"]: _parse(row) for row in csv.DictReader(file)}
+
+
+def reference_scores(rom_id: str) -> ReferenceScores | None:
+    """The reference scores for a ROM id such as 'demon_attack'; None for a game the table lacks."""
+    return _table().get(display_name(rom_id))
+
+
+def human_normalized(score: float, ref: ReferenceScores) -> float:
+    """The human-normalized score in percent: 0 is random play, 100 is the human baseline."""
+    return 100 * (score - ref.random) / (ref.human - ref.random)
+
+
+def _num(value: float) -> str:
+    return f"{value:.10g}"
+
+
+def comparison_lines(mean_score: float, rom_id: str) -> list[str]:
+    """Human-readable lines comparing a mean evaluation score with the published ones for the game."""
+    ref = reference_scores(rom_id)
+    if ref is None:
+        return [f"no reference scores for {rom_id}"]
+    if ref.dqn_nature_mean is None or ref.dqn_nature_std is None:
+        nature = "Nature DQN (Mnih et al. 2015): not reported"
+    else:
+        nature = f"Nature DQN (Mnih et al. 2015): {_num(ref.dqn_nature_mean)} ± {_num(ref.dqn_nature_std)}"
+    return [
+        f"{ref.game}: mean score {mean_score:.1f}",
+        f"random {_num(ref.random)}, human {_num(ref.human)} ({BASELINES})",
+        nature,
+        f"human-normalized: {human_normalized(mean_score, ref):.1f}% ({BASELINES})",
+    ]
