@@ -13,6 +13,7 @@ from atari_dqn.errors import UserError
 _PREFIX = re.compile(r"^ale/", re.IGNORECASE)
 _VERSION = re.compile(r"-v\d+$", re.IGNORECASE)
 _VARIANTS = ("noframeskip", "deterministic")
+TOY_GAME = "catch"  # the built-in pixel game of toy.py, for tests and quick checks
 
 
 def _key(name: str) -> str:
@@ -43,6 +44,8 @@ def normalize_game(name: str) -> str:
     key = _key(_VERSION.sub("", _PREFIX.sub("", name.strip())))
     for variant in _VARIANTS:
         key = key.removesuffix(variant)
+    if key == TOY_GAME:
+        return TOY_GAME
     ids_by_key = _ids_by_key()
     if key in ids_by_key:
         return ids_by_key[key]

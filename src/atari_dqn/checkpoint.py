@@ -1,0 +1,92 @@
+"""Atomic saving and safe loading of checkpoints and model files.
+
+A checkpoint is written to a temporary file in the same directory, flushed to disk, then renamed
+over the target, so a crash at any moment leaves either the old file or the new one, never half
+of one. Loading goes through `torch.load(weights_only=True)` (tensors and plain Python values
+only) or safetensors: it never runs code from the file.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, safe_open, save_file
+
+from atari_dqn.config import Config, config_from_dict
+from atari_dqn.errors import UserError
+
+MODEL_FORMAT = "atari-dqn-model-1"
+CHECKPOINT_FORMAT = "atari-dqn-checkpoint-1"
+
+
+def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
+    """Call `write(tmp)` on a temporary file beside `path`, fsync it, and rename it onto `path`."""
+    path = Path(path)
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    tmp = Path(tmp_name)
+    try:
+        write(tmp)
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    dir_fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)
+    finally:
+        os.close(dir_fd)
+
+
+def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
+    """Atomically save a checkpoint dict (tensors and plain Python values)."""
+    atomic_write(path, lambda tmp: torch.save({"format": CHECKPOINT_FORMAT, **state}, tmp))
+
+
+def load_checkpoint(path: Path) -> dict[str, Any]:
+    """Load a checkpoint safely; a missing, corrupt or foreign file raises UserError."""
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise UserError(f"no checkpoint at {path}") from None
+    except Exception as e:  # torch raises many types for a damaged file
+        raise UserError(f"{path} is not a readable atari-dqn checkpoint ({type(e).__name__})") from None
+    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+        raise UserError(f"{path} is not an atari-dqn checkpoint")
+    return state
+
+
+def save_model(path: Path, network: torch.nn.Module, config: Config, num_actions: int) -> None:
+    """Atomically write the online network's weights as safetensors, with the config it needs."""
+    tensors = {k: v.detach().cpu().contiguous() for k, v in network.state_dict().items()}
+    metadata = {"format": MODEL_FORMAT, "config": json.dumps(config.to_dict()), "num_actions": str(num_actions)}
+    atomic_write(path, lambda tmp: save_file(tensors, str(tmp), metadata=metadata))
+
+
+def load_model(path: Path) -> tuple[dict[str, torch.Tensor], Config, int]:
+    """Weights, config and action count of a model file; bad files raise UserError."""
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            metadata = f.metadata() or {}
+        tensors = load_file(str(path))
+    except FileNotFoundError:
+        raise UserError(f"no model file at {path}") from None
+    except (SafetensorError, OSError, ValueError) as e:
+        raise UserError(f"{path} is not a readable safetensors model ({type(e).__name__})") from None
+    if metadata.get("format") != MODEL_FORMAT:
+        raise UserError(f"{path} is not an atari-dqn model file")
+    try:
+        config = config_from_dict(json.loads(metadata["config"]))
+        num_actions = int(metadata["num_actions"])
+    except (KeyError, ValueError) as e:
+        raise UserError(f"{path} has damaged metadata ({e})") from None
+    return tensors, config, num_actions

@@ -1,0 +1,212 @@
+"""The run configuration: one typed dataclass, the presets, and `--set key=value` parsing.
+
+Every field that counts something names its unit: `_frames` (emulator frames), `_steps`
+(agent steps: one action, which is `action_repeat_frames` frames) or `_updates` (gradient steps).
+The defaults are the Nature DQN settings (Mnih et al. 2015, Extended Data Table 1).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import json
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from atari_dqn.errors import UserError
+
+
+def _f(default: Any, help: str, *, min: float | None = None, max: float | None = None,
+       choices: tuple[str, ...] | None = None) -> Any:
+    return field(default=default, metadata={"help": help, "min": min, "max": max, "choices": choices})
+
+
+@dataclass
+class Config:
+    """All settings of a run. Defaults are Nature DQN; see `PRESETS` for the others."""
+
+    # What to play, and under which rules.
+    game: str = _f("demon_attack", "ALE ROM id (any spelling is normalized by games.normalize_game)")
+    protocol: str = _f("nature", "training/evaluation protocol (see envs.PROTOCOLS)", choices=("nature", "sticky"))
+    preset: str = _f("nature", "the preset these settings started from", choices=("nature", "report"))
+    seed: int = _f(0, "seed of every random number generator of the run", min=0, max=2**31 - 1)
+    num_envs: int = _f(4, "K, environments stepped together (one replay stream each)", min=1, max=256)
+    total_frames: int = _f(50_000_000, "training length in emulator frames", min=1)
+
+    # The Atari preprocessing (done by ale-py's C++ vector env).
+    action_repeat_frames: int = _f(4, "frames each action is repeated for (max over the last two)", min=1, max=16)
+    history_frames: int = _f(4, "frames stacked into one state", min=1, max=16)
+    noop_max_steps: int = _f(30, "at most this many no-op actions at the start of an episode", min=0, max=1000)
+    max_episode_frames: int = _f(108_000, "training episodes are truncated (not terminated) after this many frames", min=1)
+    clip_rewards: bool = _f(True, "clip rewards to [-1, 1] for learning (scores are always raw)")
+
+    # Replay memory.
+    replay_capacity_steps: int = _f(1_000_000, "replay memory size in transitions (one per agent step)", min=1)
+    replay_start_steps: int = _f(50_000, "transitions of a uniform random policy before learning starts", min=1)
+    batch_size: int = _f(32, "transitions per minibatch", min=1, max=65536)
+
+    # Learning.
+    gamma: float = _f(0.99, "discount factor", min=0.0, max=1.0)
+    update_period_steps: int = _f(4, "one gradient update per this many agent steps, summed over all K envs", min=1)
+    target_update_period_steps: int = _f(10_000, "target network copied every this many agent steps", min=1)
+    learning_rate: float = _f(0.00025, "RMSProp learning rate", min=0.0, max=1.0)
+    rmsprop_gradient_momentum: float = _f(0.95, "RMSProp decay of the mean gradient (centered RMSProp)", min=0.0, max=1.0)
+    rmsprop_squared_gradient_momentum: float = _f(0.95, "RMSProp decay of the mean squared gradient", min=0.0, max=1.0)
+    rmsprop_min_squared_gradient: float = _f(0.01, "added to the variance estimate under the square root", min=0.0, max=1.0)
+
+    # Exploration.
+    epsilon_schedule: str = _f("linear", "shape of the epsilon decay", choices=("linear", "exponential"))
+    epsilon_start: float = _f(1.0, "epsilon at frame 0", min=0.0, max=1.0)
+    epsilon_end: float = _f(0.1, "epsilon after the decay", min=0.0, max=1.0)
+    epsilon_decay_frames: int = _f(1_000_000, "frames over which epsilon goes from start to end", min=1)
+
+    # Evaluation.
+    eval_episodes: int = _f(30, "episodes of the final evaluation", min=1, max=100_000)
+    eval_epsilon: float = _f(0.05, "epsilon during evaluation", min=0.0, max=1.0)
+    eval_period_frames: int = _f(1_000_000, "evaluate every this many training frames (0: only at the end)", min=0)
+    periodic_eval_episodes: int = _f(5, "episodes of each periodic evaluation during training", min=1, max=100_000)
+
+    # Logging and checkpoints.
+    heldout_states: int = _f(500, "states of the random policy kept to track the average max-Q (Nature Fig. 2)", min=1, max=100_000)
+    log_period_steps: int = _f(10_000, "a row of training metrics every this many agent steps", min=1)
+    checkpoint_period_frames: int = _f(1_000_000, "save a checkpoint every this many frames", min=1)
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            _check_value(f, getattr(self, f.name))
+        if self.replay_start_steps > self.replay_capacity_steps:
+            raise UserError(f"replay_start_steps ({self.replay_start_steps}) must not exceed "
+                            f"replay_capacity_steps ({self.replay_capacity_steps})")
+        if self.batch_size > self.replay_start_steps:
+            raise UserError(f"batch_size ({self.batch_size}) must not exceed replay_start_steps ({self.replay_start_steps})")
+        if self.replay_capacity_steps // self.num_envs < self.history_frames + 2:
+            raise UserError("replay_capacity_steps is too small for num_envs streams")
+
+    @property
+    def target_update_period_updates(self) -> int:
+        """The target period converted to gradient updates (10,000 agent steps = 2,500 updates)."""
+        return max(1, self.target_update_period_steps // self.update_period_steps)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def replace(self, **changes: Any) -> "Config":
+        return dataclasses.replace(self, **changes)
+
+
+# The DemonAttack report's deviations from the Nature table (see docs/deviations.md).
+PRESETS: dict[str, dict[str, Any]] = {
+    "nature": {},
+    "report": {
+        "batch_size": 64,
+        "rmsprop_squared_gradient_momentum": 0.99,
+        "rmsprop_min_squared_gradient": 1e-8,
+        "epsilon_schedule": "exponential",
+        "eval_episodes": 10,
+        "eval_epsilon": 0.01,
+    },
+}
+
+FIELDS: dict[str, dataclasses.Field] = {f.name: f for f in dataclasses.fields(Config)}
+
+_SUFFIXES = {"k": 1_000, "m": 1_000_000, "g": 1_000_000_000, "b": 1_000_000_000}
+
+
+def parse_count(text: str) -> int:
+    """Parse a count such as `50M`, `1.5m`, `10k`, `1_000_000` or `1e6` into an int."""
+    s = text.strip().lower().replace("_", "").replace(",", "")
+    m = re.fullmatch(r"([0-9]*\.?[0-9]+(?:e[0-9]+)?)([kmgb]?)", s)
+    if not m:
+        raise ValueError(f"not a count: {text!r}")
+    value = float(m.group(1)) * _SUFFIXES.get(m.group(2), 1)
+    if value != int(value):
+        raise ValueError(f"not a whole number: {text!r}")
+    return int(value)
+
+
+def _parse_value(f: dataclasses.Field, text: str) -> Any:
+    kind = f.type if isinstance(f.type, str) else f.type.__name__
+    try:
+        if kind == "bool":
+            low = text.strip().lower()
+            if low in ("1", "true", "yes", "on"):
+                return True
+            if low in ("0", "false", "no", "off"):
+                return False
+            raise ValueError
+        if kind == "int":
+            return parse_count(text)
+        if kind == "float":
+            return float(text)
+        return text.strip()
+    except ValueError:
+        raise UserError(f"--set {f.name}: {text!r} is not a valid {kind}") from None
+
+
+def _check_value(f: dataclasses.Field, value: Any) -> None:
+    meta = f.metadata
+    kind = f.type if isinstance(f.type, str) else f.type.__name__
+    expected = {"int": int, "float": (int, float), "bool": bool, "str": str}[kind]
+    if not isinstance(value, expected) or (kind in ("int", "float") and isinstance(value, bool)):
+        raise UserError(f"{f.name}: expected a {kind}, got {value!r}")
+    if meta.get("choices") and value not in meta["choices"]:
+        raise UserError(f"{f.name}: {value!r} is not one of {', '.join(meta['choices'])}")
+    lo, hi = meta.get("min"), meta.get("max")
+    if (lo is not None and value < lo) or (hi is not None and value > hi):
+        bounds = f"[{lo if lo is not None else '-inf'}, {hi if hi is not None else 'inf'}]"
+        raise UserError(f"{f.name}: {value!r} is out of range {bounds}")
+
+
+def unknown_key_error(key: str) -> UserError:
+    close = difflib.get_close_matches(key, FIELDS, n=3, cutoff=0.5)
+    hint = f"did you mean {', '.join(close)}? " if close else ""
+    return UserError(f"unknown setting {key!r}; {hint}valid keys: {', '.join(FIELDS)}")
+
+
+def parse_overrides(pairs: list[str]) -> dict[str, Any]:
+    """Turn `["batch_size=64", ...]` into typed values; unknown keys and bad values raise UserError."""
+    out: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, text = pair.partition("=")
+        key = key.strip()
+        if not sep:
+            raise UserError(f"--set expects key=value, got {pair!r}")
+        if key not in FIELDS:
+            raise unknown_key_error(key)
+        out[key] = _parse_value(FIELDS[key], text)
+    return out
+
+
+def make_config(preset: str = "nature", overrides: dict[str, Any] | None = None) -> Config:
+    """The preset's settings with `overrides` applied on top; validates everything."""
+    if preset not in PRESETS:
+        raise UserError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
+    values = {**PRESETS[preset], "preset": preset, **(overrides or {})}
+    for key in values:
+        if key not in FIELDS:
+            raise unknown_key_error(key)
+    return Config(**values)
+
+
+def save_config(config: Config, path: Path) -> None:
+    path.write_text(json.dumps(config.to_dict(), indent=2) + "\n")
+
+
+def config_from_dict(data: dict[str, Any]) -> Config:
+    """Rebuild a Config from its saved dict, refusing keys this version does not know."""
+    if not isinstance(data, dict):
+        raise UserError("the saved config is not a mapping")
+    for key in data:
+        if key not in FIELDS:
+            raise UserError(f"the saved config has a setting this version does not know: {key!r}")
+    return Config(**data)
+
+
+def load_config(path: Path) -> Config:
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise UserError(f"cannot read config {path}: {e}") from None
+    return config_from_dict(data)

@@ -1,0 +1,109 @@
+"""Environments: ale-py's C++ vector env behind one small interface, and the named protocols.
+
+The interface (shared with the built-in toy game, `toy.CatchVectorEnv`):
+
+    reset(seed) -> obs (K, history, 84, 84) uint8 newest frame last, info {"lives": (K,) int32}
+    step(actions) -> obs, raw reward (K,) float32, terminated (K,) bool, truncated (K,) bool, info
+
+with "next step" autoreset: after an env returns terminated or truncated, its next step ignores
+the action, starts a new episode and returns the first observation of that episode.
+
+ale-py does the Atari preprocessing in C++: action repeat with a max over the last two frames,
+84x84 grayscale, the 4-frame stack and up to 30 no-op actions at the start of an episode. It is
+asked for raw rewards and for no life-loss signal: the training loop clips rewards itself and
+reads life losses from `info["lives"]`, so the scores it logs are the real game scores.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import asdict, dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+from atari_dqn.config import Config
+
+
+@dataclass(frozen=True)
+class EvalProtocol:
+    """How the emulator behaves and what counts as an episode, for training and evaluation."""
+
+    name: str
+    repeat_action_probability: float  # sticky actions
+    life_loss_terminal: bool  # a lost life ends the value chain for learning (the game goes on)
+    eval_max_episode_frames: int
+    description: str
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+PROTOCOLS: dict[str, EvalProtocol] = {
+    "nature": EvalProtocol(
+        "nature", 0.0, True, 18_000,
+        "Mnih et al. 2015: deterministic emulator, up to 30 no-ops, a lost life is a terminal for "
+        "learning, evaluation episodes capped at 18,000 frames (5 minutes)"),
+    "sticky": EvalProtocol(
+        "sticky", 0.25, False, 108_000,
+        "Machado et al. 2018: sticky actions 0.25, no life-loss signal, episodes capped at "
+        "108,000 frames (30 minutes)"),
+}
+
+
+class VectorEnv(Protocol):
+    num_envs: int
+    num_actions: int
+
+    def reset(self, seed: int) -> tuple[np.ndarray, dict[str, np.ndarray]]: ...
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                                 dict[str, np.ndarray]]: ...
+
+    def close(self) -> None: ...
+
+
+class AtariEnv:
+    """K Atari games in ale-py's C++ vector env, with raw rewards and `lives` in the info."""
+
+    def __init__(self, game: str, num_envs: int, *, protocol: EvalProtocol, max_episode_frames: int,
+                 noop_max_steps: int = 30, action_repeat_frames: int = 4, history_frames: int = 4,
+                 num_threads: int = 0) -> None:
+        from ale_py.vector_env import AtariVectorEnv
+
+        self._env = AtariVectorEnv(
+            game, num_envs,
+            num_threads=num_threads or min(num_envs, os.cpu_count() or 1),
+            repeat_action_probability=protocol.repeat_action_probability,
+            max_num_frames_per_episode=max_episode_frames,
+            frameskip=action_repeat_frames, stack_num=history_frames, noop_max=noop_max_steps,
+            episodic_life=False, life_loss_info=False, reward_clipping=False,
+            autoreset_mode="NextStep")
+        self.num_envs = num_envs
+        self.num_actions = int(self._env.single_action_space.n)
+
+    def reset(self, seed: int) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        obs, info = self._env.reset(seed=seed)
+        return obs, {"lives": info["lives"]}
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                                 dict[str, np.ndarray]]:
+        obs, reward, terminated, truncated, info = self._env.step(actions.astype(np.int32))
+        return obs, reward.astype(np.float32), terminated, truncated, {"lives": info["lives"]}
+
+    def close(self) -> None:
+        self._env.close()
+
+
+def make_env(config: Config, num_envs: int, *, evaluation: bool = False, protocol: str | None = None
+             ) -> VectorEnv:
+    """The env a run trains on (or evaluates on, with the protocol's episode cap)."""
+    proto = PROTOCOLS[protocol or config.protocol]
+    if config.game == "catch":
+        from atari_dqn.toy import CatchVectorEnv
+
+        return CatchVectorEnv(num_envs, history_frames=config.history_frames)
+    return AtariEnv(config.game, num_envs, protocol=proto,
+                    max_episode_frames=proto.eval_max_episode_frames if evaluation else config.max_episode_frames,
+                    noop_max_steps=config.noop_max_steps, action_repeat_frames=config.action_repeat_frames,
+                    history_frames=config.history_frames)

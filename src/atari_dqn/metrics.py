@@ -1,0 +1,80 @@
+"""Metrics: CSV files and TensorBoard events in the run directory.
+
+- `episodes.csv`: one row per training episode: raw score and length.
+- `train.csv`: every `log_period_steps`: loss, mean Q, epsilon, frames/s, the held-out average max-Q.
+- `evals.csv`: one row per periodic evaluation.
+Every row carries `frames`, `steps` and `updates`, so curves can be drawn against any unit.
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+from typing import Any
+
+EPISODE_FIELDS = ("frames", "steps", "updates", "env", "score", "length_frames")
+TRAIN_FIELDS = ("frames", "steps", "updates", "loss", "mean_q", "heldout_max_q", "epsilon", "frames_per_s")
+EVAL_FIELDS = ("frames", "steps", "updates", "episodes", "epsilon", "mean", "std", "min", "max")
+
+
+class _Csv:
+    def __init__(self, path: Path, fields: tuple[str, ...]) -> None:
+        new = not path.exists() or path.stat().st_size == 0
+        self._file = open(path, "a", newline="")
+        self._writer = csv.DictWriter(self._file, fieldnames=fields)
+        if new:
+            self._writer.writeheader()
+
+    def write(self, row: dict[str, Any]) -> None:
+        self._writer.writerow(row)
+
+    def flush(self) -> None:
+        self._file.flush()
+
+    def close(self) -> None:
+        self._file.close()
+
+
+class MetricsWriter:
+    """Appends rows to the run's CSV files and mirrors them as TensorBoard scalars."""
+
+    def __init__(self, run_dir: Path, tensorboard: bool = True) -> None:
+        self._episodes = _Csv(run_dir / "episodes.csv", EPISODE_FIELDS)
+        self._train = _Csv(run_dir / "train.csv", TRAIN_FIELDS)
+        self._evals = _Csv(run_dir / "evals.csv", EVAL_FIELDS)
+        self._tb = None
+        if tensorboard:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self._tb = SummaryWriter(str(run_dir / "tensorboard"))
+
+    def _scalars(self, prefix: str, row: dict[str, Any], skip: tuple[str, ...]) -> None:
+        if self._tb is not None:
+            for key, value in row.items():
+                if key not in skip and value is not None and value != "":
+                    self._tb.add_scalar(f"{prefix}/{key}", float(value), int(row["frames"]))
+
+    def episode(self, row: dict[str, Any]) -> None:
+        self._episodes.write(row)
+        self._scalars("episode", {"frames": row["frames"], "score": row["score"],
+                                  "length_frames": row["length_frames"]}, ("frames",))
+
+    def train(self, row: dict[str, Any]) -> None:
+        self._train.write(row)
+        self._scalars("train", row, ("frames", "steps"))
+
+    def evaluation(self, row: dict[str, Any]) -> None:
+        self._evals.write(row)
+        self._scalars("eval", row, ("frames", "steps", "updates", "episodes"))
+
+    def flush(self) -> None:
+        for f in (self._episodes, self._train, self._evals):
+            f.flush()
+        if self._tb is not None:
+            self._tb.flush()
+
+    def close(self) -> None:
+        for f in (self._episodes, self._train, self._evals):
+            f.close()
+        if self._tb is not None:
+            self._tb.close()

@@ -1,0 +1,192 @@
+"""The replay memory: each 84x84 frame stored once, stacks rebuilt when sampled.
+
+One circular buffer per environment stream (K streams, `capacity // K` slots each). A slot
+holds one frame and, once the agent has acted from it, the transition that left it: the action,
+the learning reward and whether that reward ended the value chain (a terminal for learning).
+
+At the start of an episode the whole first observation stack is written, `history - 1` older
+frames and the newest one, so every stack rebuilt from the memory is exactly the observation the
+environment gave, and a stack never reaches back into another episode. The older frames cost
+`history - 1` slots per episode (0.3% of the memory for 1,000-step episodes).
+
+A start slot can be sampled when its transition exists (`valid`), its whole stack is still in the
+memory, and the n-step window after it is complete: it either runs n transitions, meets a
+terminal (discount 0), or meets the final state of a truncated episode (bootstraps from it).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+
+@dataclass
+class Batch:
+    """A sampled minibatch, as numpy arrays (the agent moves them to its device)."""
+
+    states: np.ndarray  # (B, history, H, W) uint8
+    actions: np.ndarray  # (B,) int64
+    returns: np.ndarray  # (B,) float32: sum_{k<n} gamma^k r_{t+k}, cut at a terminal
+    discounts: np.ndarray  # (B,) float32: gamma^n, gamma^k at a truncation, 0 after a terminal
+    next_states: np.ndarray  # (B, history, H, W) uint8
+    streams: np.ndarray  # (B,) int64, where each sample lies (for priorities later)
+    slots: np.ndarray  # (B,) int64
+
+
+class ReplayMemory:
+    """Frame-once circular replay memory over K environment streams."""
+
+    def __init__(self, capacity_steps: int, num_streams: int, frame_shape: tuple[int, int] = (84, 84),
+                 history: int = 4, gamma: float = 0.99, n_step: int = 1, seed: int = 0) -> None:
+        self.slots_per_stream = capacity_steps // num_streams
+        if self.slots_per_stream < history + n_step + 1:
+            raise ValueError("replay capacity too small for the number of streams")
+        self.num_streams = num_streams
+        self.history = history
+        self.gamma = gamma
+        self.n_step = n_step
+        shape = (num_streams, self.slots_per_stream)
+        self.frames = np.zeros(shape + tuple(frame_shape), dtype=np.uint8)
+        self.actions = np.zeros(shape, dtype=np.uint8)
+        self.rewards = np.zeros(shape, dtype=np.float32)
+        self.terminal = np.zeros(shape, dtype=bool)  # the transition from this slot ended the value chain
+        self.valid = np.zeros(shape, dtype=bool)  # a transition leaves this slot
+        self.final = np.zeros(shape, dtype=bool)  # this slot holds the last state of an episode
+        self.written = np.zeros(num_streams, dtype=np.int64)  # frames ever written per stream
+        self.rng = np.random.default_rng(seed)
+        self._all = np.arange(num_streams)
+
+    # ----------------------------------------------------------------- writing
+    def _write_frames(self, streams: np.ndarray, frames: np.ndarray) -> None:
+        slots = self.written[streams] % self.slots_per_stream
+        self.frames[streams, slots] = frames
+        self.valid[streams, slots] = False
+        self.final[streams, slots] = False
+        self.terminal[streams, slots] = False
+        self.written[streams] += 1
+
+    def add_first(self, streams: np.ndarray, observations: np.ndarray) -> None:
+        """Start a new episode in `streams` with their first observation stacks (n, history, H, W)."""
+        for i in range(self.history):
+            self._write_frames(streams, observations[:, i])
+
+    def add_step(self, streams: np.ndarray, actions: np.ndarray, rewards: np.ndarray,
+                 terminals: np.ndarray, episode_ends: np.ndarray, next_frames: np.ndarray) -> None:
+        """Record one step of `streams`: the transition out of their newest frame, then the next frame.
+
+        `terminals`: the value chain ends here (game over, or a lost life under the Nature protocol).
+        `episode_ends`: the episode is over (terminated or truncated); the next frame is its last.
+        """
+        slots = (self.written[streams] - 1) % self.slots_per_stream
+        self.actions[streams, slots] = actions
+        self.rewards[streams, slots] = rewards
+        self.terminal[streams, slots] = terminals
+        self.valid[streams, slots] = True
+        self._write_frames(streams, next_frames)
+        last = (self.written[streams] - 1) % self.slots_per_stream
+        self.final[streams, last] = episode_ends
+
+    # ----------------------------------------------------------------- reading
+    def __len__(self) -> int:
+        """Transitions stored (including the few not yet sampleable at the edges)."""
+        return int(self.valid.sum())
+
+    def nbytes(self) -> int:
+        return sum(a.nbytes for a in (self.frames, self.actions, self.rewards, self.terminal, self.valid,
+                                      self.final, self.written))
+
+    def _stacks(self, streams: np.ndarray, positions: np.ndarray) -> np.ndarray:
+        """The `history`-frame stacks whose newest frame is at absolute `positions`."""
+        offsets = np.arange(self.history - 1, -1, -1)
+        slots = (positions[:, None] - offsets) % self.slots_per_stream
+        return self.frames[streams[:, None], slots]
+
+    def _candidates(self, count: int) -> tuple[np.ndarray, np.ndarray]:
+        """Uniform draws over every slot currently held: (streams, absolute positions)."""
+        sizes = np.minimum(self.written, self.slots_per_stream)
+        total = int(sizes.sum())
+        if total == 0:
+            raise ValueError("the replay memory is empty")
+        flat = self.rng.integers(0, total, size=count)
+        ends = np.cumsum(sizes)
+        streams = np.searchsorted(ends, flat, side="right")
+        oldest = self.written[streams] - sizes[streams]
+        return streams, oldest + flat - (ends[streams] - sizes[streams])
+
+    def _window(self, streams: np.ndarray, positions: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """n-step returns from each start: (ok, returns, discounts, next positions)."""
+        m = self.slots_per_stream
+        written = self.written[streams]
+        oldest = written - np.minimum(written, m)
+        ok = (positions - (self.history - 1) >= oldest) & self.valid[streams, positions % m]
+        returns = np.zeros(len(streams), dtype=np.float32)
+        discounts = np.ones(len(streams), dtype=np.float32)
+        steps = np.zeros(len(streams), dtype=np.int64)
+        running = ok.copy()
+        for k in range(self.n_step):
+            slot = (positions + k) % m
+            present = positions + k < written
+            if k > 0:
+                # The window stops at a truncated episode's last state and bootstraps from it;
+                # a slot with no transition yet (the stream's newest frame) makes it incomplete.
+                stop = running & present & ~self.valid[streams, slot] & self.final[streams, slot]
+                incomplete = running & ~(present & (self.valid[streams, slot] | self.final[streams, slot]))
+                ok &= ~incomplete
+                running &= ~(stop | incomplete)
+            returns += np.where(running, discounts * self.rewards[streams, slot], 0.0).astype(np.float32)
+            ended = running & self.terminal[streams, slot]
+            steps += running
+            discounts = np.where(running, discounts * np.float32(self.gamma), discounts)
+            discounts = np.where(ended, 0.0, discounts).astype(np.float32)
+            running &= ~ended
+        return ok, returns, discounts, positions + steps
+
+    def sample(self, batch_size: int, max_tries: int = 100) -> Batch:
+        """A uniform minibatch over the sampleable transitions."""
+        streams = np.empty(0, dtype=np.int64)
+        positions = np.empty(0, dtype=np.int64)
+        returns = discounts = next_positions = np.empty(0)
+        parts: list[tuple[np.ndarray, ...]] = []
+        have = 0
+        for _ in range(max_tries):
+            s, p = self._candidates(2 * (batch_size - have) + 8)
+            ok, r, d, nxt = self._window(s, p)
+            parts.append((s[ok], p[ok], r[ok], d[ok], nxt[ok]))
+            have += int(ok.sum())
+            if have >= batch_size:
+                break
+        else:
+            raise ValueError("the replay memory holds no sampleable transition")
+        streams, positions, returns, discounts, next_positions = (
+            np.concatenate(cols)[:batch_size] for cols in zip(*parts))
+        m = self.slots_per_stream
+        return Batch(
+            states=self._stacks(streams, positions),
+            actions=self.actions[streams, positions % m].astype(np.int64),
+            returns=returns.astype(np.float32),
+            discounts=discounts.astype(np.float32),
+            next_states=self._stacks(streams, next_positions),
+            streams=streams,
+            slots=positions % m,
+        )
+
+    # ----------------------------------------------------------------- state
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to restore the memory exactly, including its sampling RNG."""
+        return {
+            "frames": self.frames, "actions": self.actions, "rewards": self.rewards,
+            "terminal": self.terminal, "valid": self.valid, "final": self.final,
+            "written": self.written, "rng": self.rng.bit_generator.state,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        for name in ("frames", "actions", "rewards", "terminal", "valid", "final", "written"):
+            target = getattr(self, name)
+            source = np.asarray(state[name])
+            if source.shape != target.shape:
+                raise ValueError(f"replay {name}: shape {source.shape} does not match {target.shape}")
+            target[...] = source
+        self.rng.bit_generator.state = state["rng"]

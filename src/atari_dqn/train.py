@@ -1,0 +1,252 @@
+"""The training loop: wires env, replay memory and agent together and decides when things happen.
+
+Each iteration steps all K envs once (K agent steps, minus envs that are starting a new episode),
+stores the transitions, then runs however many updates are due so that there is one update per
+`update_period_steps` agent steps in total, whatever K is. No algorithm lives here.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import time
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from atari_dqn import checkpoint
+from atari_dqn.agent import Agent
+from atari_dqn.config import Config, save_config
+from atari_dqn.envs import PROTOCOLS, VectorEnv, make_env
+from atari_dqn.evaluate import evaluate
+from atari_dqn.metrics import MetricsWriter
+from atari_dqn.progress import Progress
+from atari_dqn.replay import ReplayMemory
+from atari_dqn.schedules import epsilon_at
+
+CHECKPOINT_NAME = "checkpoint.pt"
+MODEL_NAME = "model.safetensors"
+
+
+@dataclass
+class Counters:
+    """Where a run stands, in each unit."""
+
+    steps: int = 0  # agent steps (transitions), summed over envs
+    updates: int = 0  # gradient updates
+    episodes: int = 0  # finished training episodes
+
+
+@dataclass
+class TrainResult:
+    frames: int
+    steps: int
+    updates: int
+    episodes: int
+    stopped_early: bool
+    run_dir: Path
+
+
+class StopFlag:
+    """Set by SIGINT/SIGTERM; the loop checks it once per iteration and stops cleanly."""
+
+    def __init__(self) -> None:
+        self.signal_name: str | None = None
+        self._previous: dict[int, Any] = {}
+
+    def __enter__(self) -> "StopFlag":
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        self.signal_name = signal.Signals(signum).name
+
+    def __exit__(self, *exc: Any) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+    def __bool__(self) -> bool:
+        return self.signal_name is not None
+
+
+class Trainer:
+    """One training run in `run_dir`."""
+
+    def __init__(self, config: Config, run_dir: Path, device: torch.device, *,
+                 env: VectorEnv | None = None, progress: bool = True, tensorboard: bool = True) -> None:
+        self.config = config
+        self.run_dir = Path(run_dir)
+        self.device = device
+        self.protocol = PROTOCOLS[config.protocol]
+        self.env = env if env is not None else make_env(config, config.num_envs)
+        self.num_envs = self.env.num_envs
+        self.agent = Agent(self.env.num_actions, config, device)
+        self.replay = ReplayMemory(config.replay_capacity_steps, self.num_envs,
+                                   history=config.history_frames, gamma=config.gamma, seed=config.seed)
+        self.counters = Counters()
+        self.heldout: np.ndarray | None = None
+        self.show_progress = progress
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        save_config(config, self.run_dir / "config.json")
+        self.metrics = MetricsWriter(self.run_dir, tensorboard=tensorboard)
+
+    @property
+    def frames(self) -> int:
+        return self.counters.steps * self.config.action_repeat_frames
+
+    def epsilon(self) -> float:
+        c = self.config
+        if self.counters.steps < c.replay_start_steps:
+            return 1.0  # the uniform random policy that fills the memory before learning
+        return epsilon_at(self.frames, c.epsilon_schedule, c.epsilon_start, c.epsilon_end, c.epsilon_decay_frames)
+
+    # ----------------------------------------------------------------- the loop
+    def run(self) -> TrainResult:
+        c, env, replay, agent, n = self.config, self.env, self.replay, self.agent, self.counters
+        total_steps = -(-c.total_frames // c.action_repeat_frames)
+        all_envs = np.arange(self.num_envs)
+        progress = Progress(c.total_frames, self.frames) if self.show_progress else None
+        recent_scores: deque[float] = deque(maxlen=100)
+        recent_mean: float | None = None
+        loss_sum = torch.zeros((), device=self.device)
+        q_sum = torch.zeros((), device=self.device)
+        logged_updates = 0
+        next_log = n.steps + c.log_period_steps
+        next_eval = self._next_multiple(c.eval_period_frames)
+        next_checkpoint = self._next_multiple(c.checkpoint_period_frames)
+        last_log_time, last_log_frames = time.monotonic(), self.frames
+
+        obs, info = env.reset(seed=c.seed)
+        replay.add_first(all_envs, obs)
+        lives = info["lives"]
+        resetting = np.zeros(self.num_envs, dtype=bool)
+        score = np.zeros(self.num_envs)
+        length = np.zeros(self.num_envs, dtype=np.int64)
+
+        with StopFlag() as stop:
+            while n.steps < total_steps and not stop:
+                epsilon = self.epsilon()
+                actions = agent.act(obs, epsilon)
+                obs, reward, terminated, truncated, info = env.step(actions)
+
+                # What happened, per env: an env that was resetting has just started an episode.
+                stepped = ~resetting
+                ended = stepped & (terminated | truncated)
+                life_lost = stepped & (info["lives"] < lives)
+                terminal = stepped & (terminated | (life_lost & self.protocol.life_loss_terminal))
+                learn_reward = np.clip(reward, -1.0, 1.0) if c.clip_rewards else reward
+                if resetting.any():
+                    idx = np.flatnonzero(stepped)
+                    replay.add_step(idx, actions[idx], learn_reward[idx], terminal[idx], ended[idx], obs[idx, -1])
+                    replay.add_first(np.flatnonzero(resetting), obs[resetting])
+                else:
+                    replay.add_step(all_envs, actions, learn_reward, terminal, ended, obs[:, -1])
+                score += np.where(stepped, reward, 0.0)
+                length += stepped
+                n.steps += int(stepped.sum())
+                if ended.any():
+                    for k in np.flatnonzero(ended):
+                        self.metrics.episode({"frames": self.frames, "steps": n.steps, "updates": n.updates,
+                                              "env": int(k), "score": float(score[k]),
+                                              "length_frames": int(length[k]) * c.action_repeat_frames})
+                        recent_scores.append(float(score[k]))
+                        n.episodes += 1
+                    score[ended] = 0.0
+                    length[ended] = 0
+                    recent_mean = float(np.mean(recent_scores))
+                resetting = ended
+                lives = info["lives"]
+
+                # Learning: as many updates as are due at the paper's replay ratio.
+                if n.steps >= c.replay_start_steps:
+                    if self.heldout is None:
+                        self.heldout = replay.sample(c.heldout_states).states
+                    due = (n.steps - c.replay_start_steps) // c.update_period_steps
+                    while n.updates < due:
+                        loss, mean_q = agent.learn(replay.sample(c.batch_size))
+                        loss_sum += loss
+                        q_sum += mean_q
+                        n.updates += 1
+                        if n.updates % c.target_update_period_updates == 0:
+                            agent.sync_target()
+
+                if n.steps >= next_log:
+                    now = time.monotonic()
+                    count = n.updates - logged_updates
+                    self.metrics.train({
+                        "frames": self.frames, "steps": n.steps, "updates": n.updates,
+                        "loss": (loss_sum / c.batch_size / count).item() if count else "",
+                        "mean_q": (q_sum / count).item() if count else "",
+                        "heldout_max_q": self.heldout_max_q(),
+                        "epsilon": epsilon,
+                        "frames_per_s": (self.frames - last_log_frames) / max(now - last_log_time, 1e-9),
+                    })
+                    self.metrics.flush()
+                    loss_sum.zero_()
+                    q_sum.zero_()
+                    logged_updates = n.updates
+                    last_log_time, last_log_frames = now, self.frames
+                    next_log += c.log_period_steps
+                if next_eval and self.frames >= next_eval:
+                    self.periodic_eval()
+                    next_eval += c.eval_period_frames
+                if self.frames >= next_checkpoint:
+                    self.save_checkpoint()
+                    next_checkpoint += c.checkpoint_period_frames
+                if progress is not None:
+                    progress.update(self.frames, recent_mean, epsilon)
+
+            stopped = bool(stop)
+            if progress is not None:
+                progress.update(self.frames, recent_mean, self.epsilon(), force=True)
+                progress.close()
+            self.save_checkpoint()
+            self.save_model()
+            self.metrics.close()
+            env.close()
+            if stopped:
+                print(f"stopped by {stop.signal_name} at {self.frames:,} frames; checkpoint saved in {self.run_dir}",
+                      flush=True)
+        return TrainResult(self.frames, n.steps, n.updates, n.episodes, stopped, self.run_dir)
+
+    # ----------------------------------------------------------------- helpers
+    def _next_multiple(self, period: int) -> int:
+        return 0 if period == 0 else (self.frames // period + 1) * period
+
+    def heldout_max_q(self) -> float | str:
+        """Nature Fig. 2: the average over held-out states of max_a Q(s, a)."""
+        if self.heldout is None:
+            return ""
+        with torch.no_grad():
+            values = [self.agent.online(torch.as_tensor(chunk, device=self.device)).max(dim=1).values
+                      for chunk in np.array_split(self.heldout, max(1, len(self.heldout) // 256))]
+        return torch.cat(values).mean().item()
+
+    def periodic_eval(self) -> None:
+        c, n = self.config, self.counters
+        result = evaluate(self.agent.online, c, episodes=c.periodic_eval_episodes, epsilon=c.eval_epsilon,
+                          seed=c.seed + 1_000_003 * (1 + n.steps), device=self.device)
+        self.metrics.evaluation({"frames": self.frames, "steps": n.steps, "updates": n.updates,
+                                 "episodes": len(result.scores), "epsilon": result.epsilon,
+                                 "mean": result.mean, "std": result.std,
+                                 "min": min(result.scores), "max": max(result.scores)})
+        self.metrics.flush()
+
+    def save_checkpoint(self) -> None:
+        state = {
+            "config": self.config.to_dict(),
+            "counters": self.counters.__dict__.copy(),
+            "agent": self.agent.state_dict(),
+            "heldout": None if self.heldout is None else torch.from_numpy(self.heldout),
+        }
+        checkpoint.save_checkpoint(self.run_dir / CHECKPOINT_NAME, state)
+
+    def save_model(self) -> None:
+        checkpoint.save_model(self.run_dir / MODEL_NAME, self.agent.online, self.config, self.env.num_actions)
+        (self.run_dir / "summary.json").write_text(json.dumps({
+            "frames": self.frames, **self.counters.__dict__, "protocol": self.protocol.to_dict()}, indent=2) + "\n")
