@@ -90,6 +90,8 @@ class Trainer:
                                    history=config.history_frames, gamma=config.gamma, seed=config.seed)
         self.counters = Counters()
         self.heldout: np.ndarray | None = None
+        self.recent_scores: deque[float] = deque(maxlen=100)
+        self.recent_mean: float | None = None
         self.show_progress = progress
         self.run_dir.mkdir(parents=True, exist_ok=True)
         save_config(config, self.run_dir / "config.json")
@@ -106,30 +108,35 @@ class Trainer:
         return epsilon_at(self.frames, c.epsilon_schedule, c.epsilon_start, c.epsilon_end, c.epsilon_decay_frames)
 
     # ----------------------------------------------------------------- the loop
-    def run(self) -> TrainResult:
+    def _start_episodes(self) -> None:
+        obs, info = self.env.reset(seed=self.config.seed)
+        self.replay.add_first(np.arange(self.num_envs), obs)
+        self.obs, self.lives = obs, info["lives"]
+        self.resetting = np.zeros(self.num_envs, dtype=bool)
+        self.score = np.zeros(self.num_envs)
+        self.length = np.zeros(self.num_envs, dtype=np.int64)
+
+    def run(self, until_steps: int | None = None) -> TrainResult:
+        """Train until `total_frames` (or `until_steps` agent steps, or a stop signal)."""
         c, env, replay, agent, n = self.config, self.env, self.replay, self.agent, self.counters
         total_steps = -(-c.total_frames // c.action_repeat_frames)
+        stop_steps = total_steps if until_steps is None else min(until_steps, total_steps)
         all_envs = np.arange(self.num_envs)
+        if not hasattr(self, "obs"):
+            self._start_episodes()
+        obs, lives, resetting, score, length = self.obs, self.lives, self.resetting, self.score, self.length
         progress = Progress(c.total_frames, self.frames) if self.show_progress else None
-        recent_scores: deque[float] = deque(maxlen=100)
-        recent_mean: float | None = None
         loss_sum = torch.zeros((), device=self.device)
         q_sum = torch.zeros((), device=self.device)
-        logged_updates = 0
-        next_log = n.steps + c.log_period_steps
+        logged_updates = n.updates
+        next_log = (n.steps // c.log_period_steps + 1) * c.log_period_steps
         next_eval = self._next_multiple(c.eval_period_frames)
         next_checkpoint = self._next_multiple(c.checkpoint_period_frames)
         last_log_time, last_log_frames = time.monotonic(), self.frames
-
-        obs, info = env.reset(seed=c.seed)
-        replay.add_first(all_envs, obs)
-        lives = info["lives"]
-        resetting = np.zeros(self.num_envs, dtype=bool)
-        score = np.zeros(self.num_envs)
-        length = np.zeros(self.num_envs, dtype=np.int64)
+        epsilon = self.epsilon()
 
         with StopFlag() as stop:
-            while n.steps < total_steps and not stop:
+            while n.steps < stop_steps and not stop:
                 epsilon = self.epsilon()
                 actions = agent.act(obs, epsilon)
                 obs, reward, terminated, truncated, info = env.step(actions)
@@ -150,15 +157,7 @@ class Trainer:
                 length += stepped
                 n.steps += int(stepped.sum())
                 if ended.any():
-                    for k in np.flatnonzero(ended):
-                        self.metrics.episode({"frames": self.frames, "steps": n.steps, "updates": n.updates,
-                                              "env": int(k), "score": float(score[k]),
-                                              "length_frames": int(length[k]) * c.action_repeat_frames})
-                        recent_scores.append(float(score[k]))
-                        n.episodes += 1
-                    score[ended] = 0.0
-                    length[ended] = 0
-                    recent_mean = float(np.mean(recent_scores))
+                    self._episodes_ended(np.flatnonzero(ended), score, length)
                 resetting = ended
                 lives = info["lives"]
 
@@ -199,20 +198,39 @@ class Trainer:
                     self.save_checkpoint()
                     next_checkpoint += c.checkpoint_period_frames
                 if progress is not None:
-                    progress.update(self.frames, recent_mean, epsilon)
+                    progress.update(self.frames, self.recent_mean, epsilon)
 
+            self.obs, self.lives, self.resetting, self.score, self.length = obs, lives, resetting, score, length
             stopped = bool(stop)
             if progress is not None:
-                progress.update(self.frames, recent_mean, self.epsilon(), force=True)
+                progress.update(self.frames, self.recent_mean, epsilon, force=True)
                 progress.close()
-            self.save_checkpoint()
-            self.save_model()
-            self.metrics.close()
-            env.close()
+            if stopped or n.steps >= total_steps:
+                self.finish()
             if stopped:
                 print(f"stopped by {stop.signal_name} at {self.frames:,} frames; checkpoint saved in {self.run_dir}",
                       flush=True)
         return TrainResult(self.frames, n.steps, n.updates, n.episodes, stopped, self.run_dir)
+
+    def _episodes_ended(self, envs: np.ndarray, score: np.ndarray, length: np.ndarray) -> None:
+        """Log the finished episodes (a rare event) and clear their running score."""
+        n = self.counters
+        for k in envs:
+            self.metrics.episode({"frames": self.frames, "steps": n.steps, "updates": n.updates, "env": int(k),
+                                  "score": float(score[k]),
+                                  "length_frames": int(length[k]) * self.config.action_repeat_frames})
+            self.recent_scores.append(float(score[k]))
+            n.episodes += 1
+        score[envs] = 0.0
+        length[envs] = 0
+        self.recent_mean = float(np.mean(self.recent_scores))
+
+    def finish(self) -> None:
+        """Save the checkpoint and the model file, close files and the env."""
+        self.save_checkpoint()
+        self.save_model()
+        self.metrics.close()
+        self.env.close()
 
     # ----------------------------------------------------------------- helpers
     def _next_multiple(self, period: int) -> int:

@@ -1,0 +1,126 @@
+"""`atari-dqn bench`: speed and memory of each part alone, then of the whole training loop.
+
+All rates are measured in one process, one after another, so their ratios are meaningful even on
+a shared, noisy machine. `loop_efficiency` compares the full loop with what its parts predict at
+the paper's replay ratio: 1 / (1/env_steps_per_s + 1/(update_period_steps * updates_per_s)).
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import tempfile
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import torch
+
+from atari_dqn.agent import Agent
+from atari_dqn.config import Config, make_config
+from atari_dqn.envs import make_env
+from atari_dqn.replay import ReplayMemory
+
+BENCH_BATCH = 32
+
+
+def _rate(fn: Callable[[], int], seconds: float, warmup: int = 3) -> float:
+    """Calls of `fn` per second (each call returns how many units it did), over about `seconds`."""
+    for _ in range(warmup):
+        fn()
+    done, start = 0, time.perf_counter()
+    while True:
+        done += fn()
+        elapsed = time.perf_counter() - start
+        if elapsed >= seconds:
+            return done / elapsed
+
+
+def _random_replay(config: Config, capacity: int, fill_steps: int, rng: np.random.Generator) -> ReplayMemory:
+    replay = ReplayMemory(capacity, config.num_envs, history=config.history_frames, gamma=config.gamma)
+    streams = np.arange(config.num_envs)
+    frames = rng.integers(0, 256, size=(64, config.num_envs, 84, 84), dtype=np.uint8)
+    replay.add_first(streams, np.repeat(frames[0][:, None], config.history_frames, axis=1))
+    zeros = np.zeros(config.num_envs, dtype=bool)
+    for t in range(fill_steps // config.num_envs):
+        replay.add_step(streams, rng.integers(0, 6, config.num_envs), rng.random(config.num_envs, dtype=np.float32),
+                        zeros, zeros, frames[t % 64])
+    return replay
+
+
+def run_bench(game: str, *, device: torch.device, num_envs: int | None = None, seconds: float = 10.0
+              ) -> dict[str, Any]:
+    """Measure every part, then the whole loop; returns a flat dict of numbers and facts."""
+    overrides: dict[str, Any] = {"game": game}
+    if num_envs is not None:
+        overrides["num_envs"] = num_envs
+    config = make_config("nature", overrides)
+    k = config.num_envs
+    rng = np.random.default_rng(0)
+    report: dict[str, Any] = {
+        "game": game, "num_envs": k, "device": str(device), "torch": torch.__version__,
+        "torch_threads": torch.get_num_threads(), "cpu_count": os.cpu_count(), "machine": platform.machine(),
+        "batch_size": BENCH_BATCH, "update_period_steps": config.update_period_steps,
+    }
+
+    # The vector env alone, random actions.
+    env = make_env(config, k)
+    env.reset(seed=0)
+    num_actions = env.num_actions
+
+    def env_step() -> int:
+        env.step(rng.integers(0, num_actions, size=k))
+        return k
+
+    report["env_steps_per_s"] = _rate(env_step, seconds)
+    env.close()
+
+    # Replay memory: bytes per transition at full Nature size (allocated, not touched), sampling.
+    full = ReplayMemory(config.replay_capacity_steps, k, history=config.history_frames)
+    report["replay_bytes_per_transition"] = full.nbytes() / config.replay_capacity_steps
+    del full
+    replay = _random_replay(config, 200_000, 20_000, rng)
+    report["replay_sample_us"] = 1e6 / _rate(lambda: (replay.sample(BENCH_BATCH), 1)[1], seconds / 2)
+
+    # One gradient update of a fixed minibatch, and one batched action choice for K envs.
+    agent = Agent(num_actions, config, device)
+    batch = replay.sample(BENCH_BATCH)
+    report["updates_per_s"] = _rate(lambda: (agent.learn(batch), 1)[1], seconds)
+    observations = batch.states[:1].repeat(k, axis=0)
+    report["act_us"] = 1e6 / _rate(lambda: (agent.act(observations, 0.0), 1)[1], seconds / 2)
+
+    # The whole training loop at the paper's replay ratio, after a short random warm-up.
+    from atari_dqn.train import Trainer
+
+    warmup_steps = 2_000
+    loop_config = config.replace(replay_capacity_steps=100_000, replay_start_steps=warmup_steps,
+                                 total_frames=10**12, eval_period_frames=0, checkpoint_period_frames=10**12,
+                                 heldout_states=100)
+    with tempfile.TemporaryDirectory() as tmp:
+        trainer = Trainer(loop_config, tmp, device, progress=False, tensorboard=False)
+        trainer.run(until_steps=warmup_steps + 200)
+        start_steps, start = trainer.counters.steps, time.perf_counter()
+        step = max(200, int(50 * k))
+        while time.perf_counter() - start < seconds:
+            trainer.run(until_steps=trainer.counters.steps + step)
+        report["train_steps_per_s"] = (trainer.counters.steps - start_steps) / (time.perf_counter() - start)
+        trainer.env.close()
+        trainer.metrics.close()
+
+    predicted = 1.0 / (1.0 / report["env_steps_per_s"] + 1.0 / (config.update_period_steps * report["updates_per_s"]))
+    report["predicted_train_steps_per_s"] = predicted
+    report["loop_efficiency"] = report["train_steps_per_s"] / predicted
+    report["train_frames_per_s"] = report["train_steps_per_s"] * config.action_repeat_frames
+    return report
+
+
+def format_report(report: dict[str, Any]) -> str:
+    """The report as aligned `name  value` lines."""
+    lines = []
+    for key, value in report.items():
+        text = f"{value:,.1f}" if isinstance(value, float) else str(value)
+        if key == "loop_efficiency":
+            text = f"{value:.2f}"
+        lines.append(f"{key:30s} {text}")
+    return "\n".join(lines)

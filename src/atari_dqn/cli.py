@@ -1,0 +1,216 @@
+"""The `atari-dqn` command: train, eval, games, bench.
+
+Every expected error (bad input, an unusable file) becomes one line on stderr and exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import NoReturn
+
+from atari_dqn.errors import UserError
+
+EXIT_USAGE = 2
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line, not the usage text plus a line."""
+
+    def error(self, message: str) -> NoReturn:
+        command = self.prog.partition(" ")[2]
+        raise UserError(f"{command + ': ' if command else ''}{message} (see '{self.prog} --help')")
+
+
+def _device(name: str):
+    import torch
+
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise UserError("--device cuda: no CUDA GPU is available on this machine (use --device cpu or auto)")
+    return torch.device(name)
+
+
+def _positive_count(text: str) -> int:
+    from atari_dqn.config import parse_count
+
+    try:
+        value = parse_count(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be positive, got {text!r}")
+    return value
+
+
+def _probability(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {text!r}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="atari-dqn", description="Nature DQN and its successors on Atari 2600 games.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    p = sub.add_parser("train", help="train an agent")
+    p.add_argument("--game", default="DemonAttack", help="any ALE game, e.g. DemonAttack, pong, ALE/Breakout-v5")
+    p.add_argument("--preset", default="nature", help="nature (Extended Data Table 1) or report (the DemonAttack report)")
+    p.add_argument("--frames", type=_positive_count, help="training length in frames, e.g. 50M (default: the preset's)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--envs", type=_positive_count, help="K environments stepped together (default: the preset's)")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+    p.add_argument("--run-dir", type=Path, help="where the run is written (default: runs/GAME-PRESET-seedN)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override any setting, e.g. --set batch_size=64 (repeatable)")
+    p.add_argument("--force", action="store_true", help="start afresh even if the run directory exists")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar or progress lines")
+
+    p = sub.add_parser("eval", help="evaluate a trained agent")
+    p.add_argument("run", type=Path, help="a run directory or a model file (.safetensors)")
+    p.add_argument("--episodes", type=_positive_count, help="default: the run's preset (nature 30, report 10)")
+    p.add_argument("--epsilon", type=_probability, help="default: the run's preset (nature 0.05, report 0.01)")
+    p.add_argument("--protocol", choices=("nature", "sticky"), help="default: the protocol the run trained under")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+
+    sub.add_parser("games", help="list the games")
+
+    p = sub.add_parser("bench", help="measure speed and memory on this machine")
+    p.add_argument("--game", default="DemonAttack")
+    p.add_argument("--envs", type=_positive_count, help="K environments (default: the nature preset's)")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+    p.add_argument("--seconds", type=float, default=10.0, help="time spent on each measurement")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    return parser
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from atari_dqn.config import make_config, parse_overrides
+    from atari_dqn.games import display_name, normalize_game
+    from atari_dqn.train import Trainer
+
+    overrides = parse_overrides(args.overrides)
+    overrides["game"] = normalize_game(args.game)
+    overrides["seed"] = args.seed
+    if args.frames is not None:
+        overrides["total_frames"] = args.frames
+    if args.envs is not None:
+        overrides["num_envs"] = args.envs
+    config = make_config(args.preset, overrides)
+    device = _device(args.device)
+    run_dir = args.run_dir or Path("runs") / f"{display_name(config.game)}-{config.preset}-seed{config.seed}"
+    if run_dir.exists() and any(run_dir.iterdir()) and not args.force:
+        raise UserError(f"run directory {run_dir} already exists; pass --force to overwrite it "
+                        f"or --run-dir to choose another")
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise UserError(f"cannot create run directory {run_dir}: {e.strerror}") from None
+    print(f"training {display_name(config.game)} ({config.preset} preset, {config.protocol} protocol) for "
+          f"{config.total_frames:,} frames on {device}, {config.num_envs} envs; run directory {run_dir}", flush=True)
+    result = Trainer(config, run_dir, device, progress=not args.no_progress).run()
+    print(f"done: {result.frames:,} frames, {result.updates:,} updates, {result.episodes:,} episodes; "
+          f"model in {run_dir / 'model.safetensors'}", flush=True)
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    import torch
+
+    from atari_dqn.checkpoint import load_checkpoint, load_model
+    from atari_dqn.config import config_from_dict
+    from atari_dqn.evaluate import evaluate
+    from atari_dqn.games import display_name
+    from atari_dqn.networks import QNetwork
+    from atari_dqn.scores import comparison_lines
+    from atari_dqn.train import CHECKPOINT_NAME, MODEL_NAME
+
+    path: Path = args.run
+    if path.is_dir():
+        if (path / MODEL_NAME).exists():
+            tensors, config, num_actions = load_model(path / MODEL_NAME)
+        elif (path / CHECKPOINT_NAME).exists():
+            state = load_checkpoint(path / CHECKPOINT_NAME)
+            config = config_from_dict(state["config"])
+            tensors = state["agent"]["online"]
+            num_actions = int(tensors["head.linear.weight"].shape[0])
+        else:
+            raise UserError(f"{path} holds neither {MODEL_NAME} nor {CHECKPOINT_NAME}")
+        out_path = path / "eval.json"
+    elif path.exists():
+        tensors, config, num_actions = load_model(path)
+        out_path = path.with_suffix(".eval.json")
+    else:
+        raise UserError(f"no run directory or model file at {path}")
+    device = _device(args.device)
+    network = QNetwork(num_actions, config.history_frames)
+    try:
+        network.load_state_dict(tensors)
+    except RuntimeError:
+        raise UserError(f"{path}: the weights do not fit a Nature Q-network with {num_actions} actions") from None
+    network.to(device)
+    episodes = args.episodes or config.eval_episodes
+    epsilon = config.eval_epsilon if args.epsilon is None else args.epsilon
+    result = evaluate(network, config, episodes=episodes, epsilon=epsilon, seed=args.seed,
+                      protocol=args.protocol, device=device)
+    name = display_name(config.game)
+    print(f"{name}: {episodes} episodes, epsilon {epsilon}, protocol {result.protocol['name']}, seed {args.seed}")
+    for i, (score, length) in enumerate(zip(result.scores, result.lengths_frames), 1):
+        print(f"  episode {i:3d}: score {score:10.1f}  ({length:,} frames)")
+    print(f"mean {result.mean:.1f} ± {result.std:.1f}")
+    for line in comparison_lines(result.mean, config.game):
+        print(line)
+    try:
+        out_path.write_text(json.dumps(result.to_dict(), indent=2) + "\n")
+    except OSError as e:
+        raise UserError(f"cannot write {out_path}: {e.strerror}") from None
+    print(f"wrote {out_path}")
+    return 0
+
+
+def cmd_games(args: argparse.Namespace) -> int:
+    from atari_dqn.games import TOY_GAME, all_games, display_name
+    from atari_dqn.scores import reference_scores
+
+    for rom_id in all_games():
+        mark = "" if reference_scores(rom_id) else "   (no reference scores)"
+        print(f"{display_name(rom_id):24s} {rom_id}{mark}")
+    print(f"{'Catch':24s} {TOY_GAME}   (built-in toy game for tests)")
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from atari_dqn.bench import format_report, run_bench
+    from atari_dqn.games import normalize_game
+
+    report = run_bench(normalize_game(args.game), device=_device(args.device), num_envs=args.envs,
+                       seconds=args.seconds)
+    print(json.dumps(report, indent=2) if args.json else format_report(report))
+    return 0
+
+
+COMMANDS = {"train": cmd_train, "eval": cmd_eval, "games": cmd_games, "bench": cmd_bench}
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+        return COMMANDS[args.command](args)
+    except UserError as e:
+        print(f"atari-dqn: error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("atari-dqn: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
