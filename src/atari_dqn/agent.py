@@ -20,7 +20,7 @@ import torch
 import torch.nn.functional as F
 
 from atari_dqn.config import Config
-from atari_dqn.networks import QNetwork
+from atari_dqn.networks import QNetwork, use_bf16
 from atari_dqn.optimizers import DeepMindRMSprop
 from atari_dqn.replay import Batch
 
@@ -49,7 +49,8 @@ class Agent:
         self.device = device
         self.gamma = config.gamma
         torch.manual_seed(config.seed)
-        self.online = QNetwork(num_actions, config.history_frames).to(device)
+        self.online = QNetwork(num_actions, config.history_frames,
+                               bf16=use_bf16(config.precision, device)).to(device)
         self.target = copy.deepcopy(self.online).requires_grad_(False)
         self.optimizer = DeepMindRMSprop(
             self.online.parameters(), lr=config.learning_rate,

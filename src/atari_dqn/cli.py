@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 from typing import NoReturn
@@ -43,6 +44,16 @@ def _positive_count(text: str) -> int:
         raise argparse.ArgumentTypeError(str(e)) from None
     if value <= 0:
         raise argparse.ArgumentTypeError(f"must be positive, got {text!r}")
+    return value
+
+
+def _positive_seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a positive number of seconds, got {text!r}")
     return value
 
 
@@ -87,7 +98,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--game", default="DemonAttack")
     p.add_argument("--envs", type=_positive_count, help="K environments (default: the nature preset's)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
-    p.add_argument("--seconds", type=float, default=10.0, help="time spent on each measurement")
+    p.add_argument("--seconds", type=_positive_seconds, default=10.0, help="time spent on each measurement")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     return parser
 
@@ -107,6 +118,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     config = make_config(args.preset, overrides)
     device = _device(args.device)
     run_dir = args.run_dir or Path("runs") / f"{display_name(config.game)}-{config.preset}-seed{config.seed}"
+    if run_dir.exists() and not run_dir.is_dir():
+        raise UserError(f"--run-dir {run_dir} is a file, not a directory")
     if run_dir.exists() and any(run_dir.iterdir()) and not args.force:
         raise UserError(f"run directory {run_dir} already exists; pass --force to overwrite it "
                         f"or --run-dir to choose another")
@@ -129,7 +142,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from atari_dqn.config import config_from_dict
     from atari_dqn.evaluate import evaluate
     from atari_dqn.games import display_name
-    from atari_dqn.networks import QNetwork
+    from atari_dqn.networks import QNetwork, use_bf16
     from atari_dqn.scores import comparison_lines
     from atari_dqn.train import CHECKPOINT_NAME, MODEL_NAME
 
@@ -151,7 +164,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     else:
         raise UserError(f"no run directory or model file at {path}")
     device = _device(args.device)
-    network = QNetwork(num_actions, config.history_frames)
+    network = QNetwork(num_actions, config.history_frames, bf16=use_bf16(config.precision, device))
     try:
         network.load_state_dict(tensors)
     except RuntimeError:

@@ -8,7 +8,9 @@ The defaults are the Nature DQN settings (Mnih et al. 2015, Extended Data Table 
 from __future__ import annotations
 
 import dataclasses
+import decimal
 import difflib
+import math
 import json
 import re
 from dataclasses import dataclass, field
@@ -68,6 +70,10 @@ class Config:
     eval_period_frames: int = _f(1_000_000, "evaluate every this many training frames (0: only at the end)", min=0)
     periodic_eval_episodes: int = _f(5, "episodes of each periodic evaluation during training", min=1, max=100_000)
 
+    # Numerics.
+    precision: str = _f("auto", "network arithmetic: auto (bf16 on CPUs with AMX), fp32 or bf16",
+                        choices=("auto", "fp32", "bf16"))
+
     # Logging and checkpoints.
     heldout_states: int = _f(500, "states of the random policy kept to track the average max-Q (Nature Fig. 2)", min=1, max=100_000)
     log_period_steps: int = _f(10_000, "a row of training metrics every this many agent steps", min=1)
@@ -111,17 +117,17 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 FIELDS: dict[str, dataclasses.Field] = {f.name: f for f in dataclasses.fields(Config)}
 
-_SUFFIXES = {"k": 1_000, "m": 1_000_000, "g": 1_000_000_000, "b": 1_000_000_000}
+_SUFFIXES = {"": 1, "k": 10**3, "m": 10**6, "g": 10**9, "b": 10**9}
 
 
 def parse_count(text: str) -> int:
     """Parse a count such as `50M`, `1.5m`, `10k`, `1_000_000` or `1e6` into an int."""
     s = text.strip().lower().replace("_", "").replace(",", "")
-    m = re.fullmatch(r"([0-9]*\.?[0-9]+(?:e[0-9]+)?)([kmgb]?)", s)
+    m = re.fullmatch(r"([+-]?[0-9]*\.?[0-9]+(?:e[0-9]{1,3})?)([kmgb]?)", s)
     if not m:
         raise ValueError(f"not a count: {text!r}")
-    value = float(m.group(1)) * _SUFFIXES.get(m.group(2), 1)
-    if value != int(value):
+    value = decimal.Decimal(m.group(1)) * _SUFFIXES[m.group(2)]
+    if value != value.to_integral_value():
         raise ValueError(f"not a whole number: {text!r}")
     return int(value)
 
@@ -151,6 +157,8 @@ def _check_value(f: dataclasses.Field, value: Any) -> None:
     expected = {"int": int, "float": (int, float), "bool": bool, "str": str}[kind]
     if not isinstance(value, expected) or (kind in ("int", "float") and isinstance(value, bool)):
         raise UserError(f"{f.name}: expected a {kind}, got {value!r}")
+    if kind == "float" and not math.isfinite(value):
+        raise UserError(f"{f.name}: {value!r} is not a finite number")
     if meta.get("choices") and value not in meta["choices"]:
         raise UserError(f"{f.name}: {value!r} is not one of {', '.join(meta['choices'])}")
     lo, hi = meta.get("min"), meta.get("max")
@@ -165,6 +173,10 @@ def unknown_key_error(key: str) -> UserError:
     return UserError(f"unknown setting {key!r}; {hint}valid keys: {', '.join(FIELDS)}")
 
 
+# Settings that have a command-line flag of their own; `--set` refuses them so two sources never disagree.
+FLAG_KEYS = {"preset": "--preset", "game": "--game", "seed": "--seed"}
+
+
 def parse_overrides(pairs: list[str]) -> dict[str, Any]:
     """Turn `["batch_size=64", ...]` into typed values; unknown keys and bad values raise UserError."""
     out: dict[str, Any] = {}
@@ -175,6 +187,8 @@ def parse_overrides(pairs: list[str]) -> dict[str, Any]:
             raise UserError(f"--set expects key=value, got {pair!r}")
         if key not in FIELDS:
             raise unknown_key_error(key)
+        if key in FLAG_KEYS:
+            raise UserError(f"--set {key}: use {FLAG_KEYS[key]} instead")
         out[key] = _parse_value(FIELDS[key], text)
     return out
 
@@ -183,7 +197,10 @@ def make_config(preset: str = "nature", overrides: dict[str, Any] | None = None)
     """The preset's settings with `overrides` applied on top; validates everything."""
     if preset not in PRESETS:
         raise UserError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
-    values = {**PRESETS[preset], "preset": preset, **(overrides or {})}
+    overrides = overrides or {}
+    if "preset" in overrides:
+        raise UserError("the preset is chosen by name (--preset), not overridden")
+    values = {**PRESETS[preset], "preset": preset, **overrides}
     for key in values:
         if key not in FIELDS:
             raise unknown_key_error(key)

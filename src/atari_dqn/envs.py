@@ -78,7 +78,7 @@ class AtariEnv:
             max_num_frames_per_episode=max_episode_frames,
             frameskip=action_repeat_frames, stack_num=history_frames, noop_max=noop_max_steps,
             episodic_life=False, life_loss_info=False, reward_clipping=False,
-            autoreset_mode="NextStep")
+            use_fire_reset=False, autoreset_mode="NextStep")
         self.num_envs = num_envs
         self.num_actions = int(self._env.single_action_space.n)
 

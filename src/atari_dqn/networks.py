@@ -3,6 +3,9 @@
 A Q-network is a torso (pixels to features) followed by a head (features to action values).
 PyTorch's default layer initialisation, uniform in +-1/sqrt(fan_in) for weights and biases, is
 the same as the Torch7 default that DeepMind's released DQN code used.
+
+On CPUs with AMX the torso can run in bfloat16 autocast with channels-last tensors, about 1.5x
+faster per update here; the head and everything after it (targets, loss) stay in float32.
 """
 
 from __future__ import annotations
@@ -47,11 +50,34 @@ class QNetwork(nn.Module):
     """Torso and head: uint8 observations (B, history, 84, 84) to action values (B, A)."""
 
     def __init__(self, num_actions: int, history_frames: int = 4,
-                 frame_shape: tuple[int, int] = (84, 84)) -> None:
+                 frame_shape: tuple[int, int] = (84, 84), *, bf16: bool = False) -> None:
         super().__init__()
         self.num_actions = num_actions
+        self.bf16 = bf16
         self.torso = NatureTorso(history_frames, frame_shape)
         self.head = QHead(self.torso.out_features, num_actions)
+        if bf16:
+            self.torso.to(memory_format=torch.channels_last)
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
-        return self.head(self.torso(frames))
+        if not self.bf16:
+            return self.head(self.torso(frames))
+        with torch.autocast(frames.device.type, dtype=torch.bfloat16):
+            features = self.torso(frames.contiguous(memory_format=torch.channels_last))
+        return self.head(features.float())
+
+
+def cpu_has_amx_bf16() -> bool:
+    """Whether this CPU has AMX bfloat16 tiles (Linux: read from /proc/cpuinfo)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            return any(line.startswith("flags") and " amx_bf16" in line for line in f)
+    except OSError:
+        return False
+
+
+def use_bf16(precision: str, device: torch.device) -> bool:
+    """Resolve the `precision` setting: `auto` means bfloat16 on a CPU with AMX, float32 elsewhere."""
+    if precision == "auto":
+        return device.type == "cpu" and cpu_has_amx_bf16()
+    return precision == "bf16"

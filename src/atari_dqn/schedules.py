@@ -8,7 +8,7 @@ import math
 def linear_epsilon(frames: int, start: float, end: float, decay_frames: int) -> float:
     """Nature DQN: linear from `start` at frame 0 to `end` at `decay_frames`, then fixed."""
     fraction = min(1.0, frames / decay_frames)
-    return start + fraction * (end - start)
+    return (1.0 - fraction) * start + fraction * end
 
 
 def exponential_epsilon(frames: int, start: float, end: float, decay_frames: int) -> float:

@@ -1,0 +1,420 @@
+"""Tests for atari_dqn.cli: every expected error is one line on stderr and exit code 2.
+
+Nothing here trains, evaluates or benchmarks: Trainer, evaluate and run_bench are replaced by
+stand-ins that fail the test if reached, so a regression in an early check cannot start a run.
+"""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import save_file
+
+import atari_dqn
+import atari_dqn.bench
+import atari_dqn.evaluate
+import atari_dqn.train
+from atari_dqn.checkpoint import MODEL_FORMAT
+from atari_dqn.cli import main
+from atari_dqn.config import make_config
+
+
+class ReachedRealWork(Exception):
+    """Raised by the stand-ins for training, evaluation and benchmarking."""
+
+
+def _refuse(*args, **kwargs):
+    raise ReachedRealWork("the CLI got past its checks and would have started real work")
+
+
+@pytest.fixture(autouse=True)
+def no_real_work(monkeypatch, tmp_path):
+    monkeypatch.setattr(atari_dqn.train, "Trainer", _refuse)
+    monkeypatch.setattr(atari_dqn.evaluate, "evaluate", _refuse)
+    monkeypatch.setattr(atari_dqn.bench, "run_bench", _refuse)
+    monkeypatch.chdir(tmp_path)  # the default run directory runs/... lands here
+
+
+def run_error(capsys, *argv: str) -> str:
+    """Run the CLI, assert a clean usage error, and return its one stderr line."""
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    assert code == 2, f"exit code {code}; stderr {err!r}"
+    assert "Traceback" not in err
+    assert err.endswith("\n")
+    lines = err.splitlines()
+    assert len(lines) == 1, f"stderr must be exactly one line: {err!r}"
+    assert lines[0].startswith("atari-dqn: error: ")
+    assert out == "", f"nothing on stdout for an error: {out!r}"
+    return lines[0]
+
+
+def _snapshot(directory: Path) -> dict[str, tuple[bytes, int]]:
+    return {str(p.relative_to(directory)): (p.read_bytes() if p.is_file() else b"<dir>", p.stat().st_mtime_ns)
+            for p in sorted(directory.rglob("*"))}
+
+
+# --- parsing ------------------------------------------------------------------------------------------
+
+def test_no_command(capsys):
+    line = run_error(capsys)
+    assert "command" in line
+
+
+def test_unknown_command(capsys):
+    line = run_error(capsys, "fly")
+    assert "'fly'" in line
+    assert "train" in line and "eval" in line
+
+
+def test_unknown_option(capsys):
+    line = run_error(capsys, "train", "--game", "catch", "--turbo")
+    assert "--turbo" in line
+
+
+# --- train --------------------------------------------------------------------------------------------
+
+def test_train_unknown_game_names_the_closest(capsys):
+    line = run_error(capsys, "train", "--game", "demon_atack")
+    assert "demon_atack" in line
+    assert "demon_attack" in line.split("closest:", 1)[1]
+
+
+def test_train_unknown_preset(capsys):
+    line = run_error(capsys, "train", "--game", "catch", "--preset", "natur")
+    assert "natur" in line and "nature" in line and "report" in line
+
+
+def test_train_mistyped_set_key(capsys):
+    line = run_error(capsys, "train", "--game", "catch", "--set", "batch_sise=64")
+    assert "batch_sise" in line and "did you mean batch_size" in line
+    assert "learning_rate" in line  # the valid keys are listed
+
+
+def test_train_set_without_equals(capsys):
+    line = run_error(capsys, "train", "--game", "catch", "--set", "batch_size")
+    assert "key=value" in line
+
+
+@pytest.mark.parametrize("pair, field", [("batch_size=abc", "batch_size"), ("gamma=high", "gamma"),
+                                         ("clip_rewards=maybe", "clip_rewards"), ("total_frames=1.5", "total_frames")])
+def test_train_set_wrong_type(capsys, pair, field):
+    line = run_error(capsys, "train", "--game", "catch", "--set", pair)
+    assert field in line
+
+
+@pytest.mark.parametrize("pair, field, detail", [
+    ("gamma=1.5", "gamma", "[0.0, 1.0]"),
+    ("batch_size=0", "batch_size", "[1, 65536]"),
+    ("epsilon_schedule=cubic", "epsilon_schedule", "linear, exponential"),
+    ("protocol=foo", "protocol", "nature, sticky"),
+])
+def test_train_set_out_of_range_or_bad_choice(capsys, pair, field, detail):
+    line = run_error(capsys, "train", "--game", "catch", "--set", pair)
+    assert field in line and detail in line
+
+
+def test_train_cross_field_check(capsys):
+    line = run_error(capsys, "train", "--game", "catch", "--set", "replay_start_steps=2M")
+    assert "replay_start_steps" in line and "replay_capacity_steps" in line
+
+
+def test_train_negative_seed(capsys):
+    line = run_error(capsys, "train", "--game", "catch", "--seed", "-1")
+    assert "seed" in line
+
+
+@pytest.mark.parametrize("value", ["garbage", "0", "1.5", "", "-5"])
+def test_train_bad_frames(capsys, value):
+    line = run_error(capsys, "train", "--game", "catch", "--frames", value)
+    assert "--frames" in line
+
+
+@pytest.mark.parametrize("value", ["0", "many"])
+def test_train_bad_envs(capsys, value):
+    line = run_error(capsys, "train", "--game", "catch", "--envs", value)
+    assert "--envs" in line
+
+
+@pytest.mark.xfail(strict=True, reason="--frames 1e400: parse_count raises OverflowError, which argparse "
+                                       "does not turn into a usage error, so a traceback escapes")
+def test_train_overflowing_frames(capsys):
+    run_error(capsys, "train", "--game", "catch", "--device", "cuda", "--frames", "1e400")
+
+
+def test_train_device_cuda_without_gpu(capsys):
+    assert torch.cuda.is_available() is False, "this test expects a machine without a CUDA GPU"
+    line = run_error(capsys, "train", "--game", "catch", "--device", "cuda")
+    assert "--device cuda" in line
+
+
+def test_train_bad_device_name(capsys):
+    line = run_error(capsys, "train", "--game", "catch", "--device", "tpu")
+    assert "--device" in line and "tpu" in line
+
+
+def test_train_existing_run_dir_without_force(capsys, tmp_path):
+    run_dir = tmp_path / "myrun"
+    (run_dir / "sub").mkdir(parents=True)
+    (run_dir / "model.safetensors").write_bytes(b"precious weights")
+    (run_dir / "sub" / "metrics.csv").write_text("frames,score\n1,2\n")
+    before = _snapshot(run_dir)
+    line = run_error(capsys, "train", "--game", "catch", "--device", "cpu", "--run-dir", str(run_dir))
+    assert str(run_dir) in line and "--force" in line
+    assert _snapshot(run_dir) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["myrun"]
+
+
+def test_train_existing_default_run_dir_without_force(capsys, tmp_path):
+    run_dir = tmp_path / "runs" / "Catch-nature-seed3"  # cwd is tmp_path
+    run_dir.mkdir(parents=True)
+    (run_dir / "checkpoint.pt").write_bytes(b"old")
+    before = _snapshot(run_dir)
+    line = run_error(capsys, "train", "--game", "catch", "--device", "cpu", "--seed", "3")
+    assert "Catch-nature-seed3" in line
+    assert _snapshot(run_dir) == before
+
+
+@pytest.mark.xfail(strict=True, reason="--run-dir naming an existing file: run_dir.iterdir() raises "
+                                       "NotADirectoryError, which escapes as a traceback")
+def test_train_run_dir_is_a_file(capsys, tmp_path):
+    path = tmp_path / "notadir"
+    path.write_text("keep me")
+    try:
+        run_error(capsys, "train", "--game", "catch", "--device", "cpu", "--run-dir", str(path))
+    finally:
+        assert path.read_text() == "keep me"
+
+
+class _Recorded(Exception):
+    pass
+
+
+@pytest.fixture
+def recorded(monkeypatch):
+    """Replace Trainer by a stand-in that records the config and stops before any work."""
+    seen = {}
+
+    def trainer(config, run_dir, device, progress=True):
+        seen.update(config=config, run_dir=run_dir, device=device, progress=progress)
+        raise _Recorded
+
+    monkeypatch.setattr(atari_dqn.train, "Trainer", trainer)
+    return seen
+
+
+def test_train_builds_the_config_from_the_flags(recorded, tmp_path, capsys):
+    run_dir = tmp_path / "run"
+    with pytest.raises(_Recorded):
+        main(["train", "--game", "ALE/Pong-v5", "--preset", "report", "--frames", "10k", "--seed", "3",
+              "--envs", "2", "--device", "cpu", "--run-dir", str(run_dir), "--no-progress",
+              "--set", "batch_size=16", "--set", "gamma=0.9"])
+    config = recorded["config"]
+    assert config.to_dict() == make_config("report", {"game": "pong", "total_frames": 10_000, "seed": 3,
+                                                      "num_envs": 2, "batch_size": 16, "gamma": 0.9}).to_dict()
+    assert recorded["run_dir"] == run_dir and run_dir.is_dir()
+    assert recorded["device"] == torch.device("cpu")
+    assert recorded["progress"] is False
+
+
+def test_train_force_reuses_a_non_empty_run_dir(recorded, tmp_path):
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "old.txt").write_text("x")
+    with pytest.raises(_Recorded):
+        main(["train", "--game", "catch", "--device", "cpu", "--run-dir", str(run_dir), "--force"])
+    assert recorded["run_dir"] == run_dir
+
+
+def test_train_empty_existing_run_dir_is_fine(recorded, tmp_path):
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    with pytest.raises(_Recorded):
+        main(["train", "--game", "catch", "--device", "cpu", "--run-dir", str(run_dir)])
+
+
+@pytest.mark.xfail(strict=True, reason="--set seed=5 / --set game=pong are silently overwritten by the "
+                                       "--seed (default 0) and --game (default DemonAttack) flags")
+@pytest.mark.parametrize("pair, field, value", [("seed=5", "seed", 5), ("game=pong", "game", "pong")])
+def test_train_set_of_a_flag_setting_is_not_silently_dropped(recorded, tmp_path, capsys, pair, field, value):
+    try:
+        code = main(["train", "--device", "cpu", "--run-dir", str(tmp_path / "run"), "--set", pair])
+    except _Recorded:
+        assert getattr(recorded["config"], field) == value
+    else:
+        assert code == 2  # refusing with a message pointing at the flag is fine too
+
+
+# --- eval ---------------------------------------------------------------------------------------------
+
+def test_eval_missing_path(capsys, tmp_path):
+    missing = tmp_path / "nothing-here"
+    line = run_error(capsys, "eval", str(missing))
+    assert str(missing) in line
+    assert not missing.exists()
+
+
+def test_eval_without_path(capsys):
+    line = run_error(capsys, "eval")
+    assert "run" in line
+
+
+@pytest.mark.parametrize("contents", [{}, {"notes.txt": b"hello", "config.json": b"{}"}])
+def test_eval_directory_without_model(capsys, tmp_path, contents):
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    for name, data in contents.items():
+        (run_dir / name).write_bytes(data)
+    before = _snapshot(run_dir)
+    line = run_error(capsys, "eval", str(run_dir))
+    assert str(run_dir) in line and "model.safetensors" in line
+    assert _snapshot(run_dir) == before
+
+
+@pytest.mark.parametrize("data", [
+    b"",
+    b"this is not a safetensors file",
+    bytes(range(256)) * 16,
+    b"\xff\xff\xff\xff\xff\xff\xff\x00abc",  # a header length far past the end of the file
+    b"\x10\x00\x00\x00\x00\x00\x00\x00{not json here!}",  # a header that is not JSON
+])
+def test_eval_corrupt_model_file(capsys, tmp_path, data):
+    path = tmp_path / "model.safetensors"
+    path.write_bytes(data)
+    line = run_error(capsys, "eval", str(path))
+    assert str(path) in line
+    assert path.read_bytes() == data
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["model.safetensors"]  # no eval.json written
+
+
+def test_eval_corrupt_model_in_run_dir(capsys, tmp_path):
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "model.safetensors").write_bytes(b"garbage" * 10)
+    line = run_error(capsys, "eval", str(run_dir))
+    assert "model.safetensors" in line
+    assert not (run_dir / "eval.json").exists()
+
+
+def test_eval_foreign_safetensors_file(capsys, tmp_path):
+    path = tmp_path / "other.safetensors"
+    save_file({"weight": torch.zeros(3, 2), "bias": torch.ones(3)}, str(path))
+    line = run_error(capsys, "eval", str(path))
+    assert str(path) in line and "not an atari-dqn model" in line
+
+
+def test_eval_safetensors_with_foreign_metadata(capsys, tmp_path):
+    path = tmp_path / "other.safetensors"
+    save_file({"weight": torch.zeros(2)}, str(path), metadata={"format": "pt", "author": "someone"})
+    line = run_error(capsys, "eval", str(path))
+    assert "not an atari-dqn model" in line
+
+
+@pytest.mark.parametrize("metadata", [
+    {"format": MODEL_FORMAT, "config": "{not json", "num_actions": "6"},
+    {"format": MODEL_FORMAT, "num_actions": "6"},
+    {"format": MODEL_FORMAT, "config": "{}", "num_actions": "six"},
+])
+def test_eval_model_with_damaged_metadata(capsys, tmp_path, metadata):
+    path = tmp_path / "model.safetensors"
+    save_file({"weight": torch.zeros(2)}, str(path), metadata=metadata)
+    line = run_error(capsys, "eval", str(path))
+    assert str(path) in line
+
+
+def test_eval_model_with_unknown_setting_in_metadata(capsys, tmp_path):
+    path = tmp_path / "model.safetensors"
+    config = {**make_config().to_dict(), "warp_drive": True}
+    save_file({"weight": torch.zeros(2)}, str(path),
+              metadata={"format": MODEL_FORMAT, "config": json.dumps(config), "num_actions": "6"})
+    line = run_error(capsys, "eval", str(path))
+    assert "warp_drive" in line
+
+
+def test_eval_model_whose_weights_do_not_fit(capsys, tmp_path):
+    path = tmp_path / "model.safetensors"
+    save_file({"weight": torch.zeros(2)}, str(path),
+              metadata={"format": MODEL_FORMAT, "config": json.dumps(make_config().to_dict()),
+                        "num_actions": "6"})
+    line = run_error(capsys, "eval", str(path), "--device", "cpu")
+    assert "do not fit" in line and "6 actions" in line
+
+
+def test_eval_corrupt_checkpoint_in_run_dir(capsys, tmp_path):
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "checkpoint.pt").write_bytes(b"PK not really a zip archive")
+    line = run_error(capsys, "eval", str(run_dir))
+    assert "checkpoint.pt" in line
+
+
+def test_eval_foreign_checkpoint_in_run_dir(capsys, tmp_path):
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    torch.save({"weights": torch.zeros(2)}, run_dir / "checkpoint.pt")
+    line = run_error(capsys, "eval", str(run_dir))
+    assert "not an atari-dqn checkpoint" in line
+
+
+@pytest.mark.parametrize("value", ["2", "-0.1", "abc", "nan"])
+def test_eval_bad_epsilon(capsys, tmp_path, value):
+    line = run_error(capsys, "eval", str(tmp_path), "--epsilon", value)
+    assert "--epsilon" in line
+
+
+def test_eval_bad_episodes(capsys, tmp_path):
+    line = run_error(capsys, "eval", str(tmp_path), "--episodes", "0")
+    assert "--episodes" in line
+
+
+# --- bench --------------------------------------------------------------------------------------------
+
+def test_bench_unknown_game(capsys):
+    line = run_error(capsys, "bench", "--game", "demon_atack")
+    assert "demon_attack" in line
+
+
+def test_bench_device_cuda_without_gpu(capsys):
+    assert torch.cuda.is_available() is False
+    line = run_error(capsys, "bench", "--game", "pong", "--device", "cuda")
+    assert "--device cuda" in line
+
+
+@pytest.mark.xfail(strict=True, reason="bench --seconds nan/inf is accepted, and bench._rate then loops "
+                                       "forever (elapsed >= nan is never true)")
+@pytest.mark.parametrize("value", ["nan", "inf"])
+def test_bench_non_finite_seconds_rejected(capsys, value):
+    run_error(capsys, "bench", "--game", "pong", "--seconds", value)
+
+
+# --- games --------------------------------------------------------------------------------------------
+
+def test_games_lists_the_games(capsys):
+    assert main(["games"]) == 0
+    out, err = capsys.readouterr()
+    assert err == ""
+    rows = {line.split()[1]: line.split()[0] for line in out.splitlines()}
+    assert rows["demon_attack"] == "DemonAttack"
+    assert rows["pong"] == "Pong"
+    assert rows["catch"] == "Catch"
+    assert len(rows) > 50
+
+
+# --- one real process -----------------------------------------------------------------------------------
+
+def test_subprocess_exit_code_and_no_traceback(tmp_path):
+    src = str(Path(atari_dqn.__file__).resolve().parents[1])
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [src, os.environ.get("PYTHONPATH")]))}
+    proc = subprocess.run([sys.executable, "-m", "atari_dqn.cli", "train", "--game", "demon_atack"],
+                          cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    assert "Traceback" not in proc.stderr
+    lines = proc.stderr.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("atari-dqn: error:"), proc.stderr
+    assert "demon_attack" in lines[0]
+    assert proc.stdout == ""
+    assert list(tmp_path.iterdir()) == []  # no run directory was created

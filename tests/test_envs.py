@@ -1,0 +1,80 @@
+"""The Atari vector env behind the project's env interface, on a real ROM, and the protocols."""
+
+import numpy as np
+import pytest
+
+from atari_dqn.config import make_config
+from atari_dqn.envs import PROTOCOLS, AtariEnv, make_env
+from atari_dqn.toy import CatchVectorEnv
+
+
+def _random_steps(env, steps, seed=0):
+    rng = np.random.default_rng(seed)
+    for _ in range(steps):
+        yield env.step(rng.integers(0, env.num_actions, size=env.num_envs))
+
+
+def test_protocols_are_the_published_ones():
+    nature, sticky = PROTOCOLS["nature"], PROTOCOLS["sticky"]
+    assert (nature.repeat_action_probability, nature.life_loss_terminal, nature.eval_max_episode_frames) == (
+        0.0, True, 18_000)
+    assert (sticky.repeat_action_probability, sticky.life_loss_terminal) == (0.25, False)
+
+
+def test_atari_env_shapes_raw_rewards_and_lives():
+    env = AtariEnv("demon_attack", 2, protocol=PROTOCOLS["nature"], max_episode_frames=108_000)
+    obs, info = env.reset(seed=0)
+    assert obs.shape == (2, 4, 84, 84) and obs.dtype == np.uint8
+    assert env.num_actions == 6
+    assert info["lives"].shape == (2,)
+    rewards, lives = [], [info["lives"].copy()]
+    previous = obs
+    for obs, reward, terminated, truncated, info in _random_steps(env, 600):
+        assert reward.dtype == np.float32 and terminated.dtype == bool and truncated.dtype == bool
+        rewards.append(reward)
+        lives.append(info["lives"].copy())
+        # The env's own frame stack: the newest frame last, shifted by one each step.
+        assert np.array_equal(obs[:, :-1], previous[:, 1:])
+        previous = obs
+    rewards = np.concatenate(rewards)
+    assert rewards.max() > 1.0, "rewards must be raw game scores, not clipped"
+    assert (np.diff(np.stack(lives), axis=0) < 0).any(), "a random policy loses a life within 600 steps"
+    env.close()
+
+
+def test_truncation_is_not_termination_and_next_step_resets():
+    env = AtariEnv("demon_attack", 1, protocol=PROTOCOLS["nature"], max_episode_frames=400)
+    obs, _ = env.reset(seed=1)
+    steps = 0
+    for obs, reward, terminated, truncated, info in _random_steps(env, 200):
+        steps += 1
+        if truncated[0]:
+            break
+    assert truncated[0] and not terminated[0]
+    assert steps * 4 <= 400 + 8
+    before = obs
+    obs, reward, terminated, truncated, _ = env.step(np.zeros(1, dtype=np.int64))
+    assert reward[0] == 0 and not terminated[0] and not truncated[0]
+    assert not np.array_equal(obs[:, :-1], before[:, 1:]), "the step after an episode end starts a new one"
+    env.close()
+
+
+def test_same_seed_same_frames():
+    a = AtariEnv("pong", 1, protocol=PROTOCOLS["sticky"], max_episode_frames=108_000)
+    b = AtariEnv("pong", 1, protocol=PROTOCOLS["sticky"], max_episode_frames=108_000)
+    oa, _ = a.reset(seed=3)
+    ob, _ = b.reset(seed=3)
+    assert np.array_equal(oa, ob)
+    for (xa, *_), (xb, *_) in zip(_random_steps(a, 50), _random_steps(b, 50)):
+        assert np.array_equal(xa, xb)
+    a.close()
+    b.close()
+
+
+@pytest.mark.parametrize("evaluation", [False, True])
+def test_make_env_builds_the_configured_game(evaluation):
+    env = make_env(make_config("nature", {"game": "breakout"}), 3, evaluation=evaluation)
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (3, 4, 84, 84) and env.num_actions == 4
+    env.close()
+    assert isinstance(make_env(make_config("nature", {"game": "catch"}), 2), CatchVectorEnv)

@@ -1,0 +1,187 @@
+"""Tests for the Nature CNN (atari_dqn.networks).
+
+The architecture is Mnih et al. 2015 (Extended Data Table 1 / Methods): conv 32x8x8 stride 4,
+conv 64x4x4 stride 2, conv 64x3x3 stride 1, fc 512, linear to one value per action, ReLU after
+every hidden layer, no padding. Inputs are uint8 frames in [0, 255] scaled to [0, 1].
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from atari_dqn.networks import NatureTorso, QHead, QNetwork
+
+B = 2  # tiny batches: the machine is shared
+
+
+def _frames(batch: int = B, seed: int = 0) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return torch.randint(0, 256, (batch, 4, 84, 84), dtype=torch.uint8, generator=g)
+
+
+def _layers(net: QNetwork) -> list[nn.Module]:
+    """The network's modules in forward order, containers left out."""
+    return [m for m in net.modules() if not isinstance(m, (nn.Sequential, NatureTorso, QHead, QNetwork))]
+
+
+# --------------------------------------------------------------------------- architecture
+@pytest.mark.parametrize("num_actions", [6, 18])
+def test_layers_are_exactly_the_nature_architecture(num_actions):
+    net = QNetwork(num_actions)
+    layers = _layers(net)
+    kinds = [type(m) for m in layers]
+    assert kinds == [nn.Conv2d, nn.ReLU, nn.Conv2d, nn.ReLU, nn.Conv2d, nn.ReLU, nn.Flatten,
+                     nn.Linear, nn.ReLU, nn.Linear]
+    convs = [m for m in layers if isinstance(m, nn.Conv2d)]
+    spec = [(4, 32, 8, 4), (32, 64, 4, 2), (64, 64, 3, 1)]  # (in, out, kernel, stride)
+    for conv, (cin, cout, k, s) in zip(convs, spec):
+        assert conv.in_channels == cin and conv.out_channels == cout
+        assert conv.kernel_size == (k, k) and conv.stride == (s, s)
+        assert conv.padding == (0, 0) and conv.dilation == (1, 1) and conv.groups == 1
+        assert conv.bias is not None
+    fc, head = [m for m in layers if isinstance(m, nn.Linear)]
+    assert (fc.in_features, fc.out_features) == (7 * 7 * 64, 512)
+    assert (head.in_features, head.out_features) == (512, num_actions)
+    assert fc.bias is not None and head.bias is not None
+    assert net.num_actions == num_actions
+    assert net.torso.out_features == 512
+
+
+def test_intermediate_shapes_84_to_20_to_9_to_7():
+    net = QNetwork(6)
+    shapes = []
+    hooks = [m.register_forward_hook(lambda m, i, o: shapes.append(tuple(o.shape)))
+             for m in net.modules() if isinstance(m, (nn.Conv2d, nn.Linear))]
+    with torch.no_grad():
+        net(_frames())
+    for h in hooks:
+        h.remove()
+    # (84 - 8) / 4 + 1 = 20; (20 - 4) / 2 + 1 = 9; (9 - 3) / 1 + 1 = 7
+    assert shapes == [(B, 32, 20, 20), (B, 64, 9, 9), (B, 64, 7, 7), (B, 512), (B, 6)]
+
+
+@pytest.mark.parametrize("num_actions", [1, 6, 18])
+def test_output_shape_and_dtype_for_uint8_input(num_actions):
+    net = QNetwork(num_actions)
+    with torch.no_grad():
+        q = net(_frames(3))
+    assert q.shape == (3, num_actions)
+    assert q.dtype == torch.float32
+    assert torch.isfinite(q).all()
+
+
+# Parameter count, by hand (weights + biases):
+#   conv1: 4 in,  32 out, 8x8:  4 * 32 * 8 * 8  + 32  =     8,192 +  32 =     8,224
+#   conv2: 32 in, 64 out, 4x4: 32 * 64 * 4 * 4  + 64  =    32,768 +  64 =    32,832
+#   conv3: 64 in, 64 out, 3x3: 64 * 64 * 3 * 3  + 64  =    36,864 +  64 =    36,928
+#   fc:    7 * 7 * 64 = 3,136 in, 512 out: 3,136 * 512 + 512 = 1,605,632 + 512 = 1,606,144
+#   torso total: 8,224 + 32,832 + 36,928 + 1,606,144 = 1,684,128
+#   head:  512 * A + A = 513 * A
+#   A = 6:  1,684,128 + 3,078 = 1,687,206
+#   A = 18: 1,684,128 + 9,234 = 1,693,362
+@pytest.mark.parametrize("num_actions,expected", [(6, 1_687_206), (18, 1_693_362)])
+def test_parameter_count_by_hand(num_actions, expected):
+    net = QNetwork(num_actions)
+    assert sum(p.numel() for p in net.parameters()) == expected
+    assert sum(p.numel() for p in net.torso.parameters()) == 1_684_128
+    assert sum(p.numel() for p in net.head.parameters()) == 513 * num_actions
+    assert all(p.requires_grad for p in net.parameters())
+
+
+# --------------------------------------------------------------------------- forward
+def _reference_forward(net: QNetwork, x01: torch.Tensor) -> torch.Tensor:
+    """The Nature forward pass in plain functional torch, on an input already in [0, 1]."""
+    c1, c2, c3 = [m for m in net.modules() if isinstance(m, nn.Conv2d)]
+    fc, head = [m for m in net.modules() if isinstance(m, nn.Linear)]
+    h = F.relu(F.conv2d(x01, c1.weight, c1.bias, stride=4))
+    h = F.relu(F.conv2d(h, c2.weight, c2.bias, stride=2))
+    h = F.relu(F.conv2d(h, c3.weight, c3.bias, stride=1))
+    h = F.relu(F.linear(h.reshape(len(h), -1), fc.weight, fc.bias))
+    return F.linear(h, head.weight, head.bias)
+
+
+def test_forward_divides_uint8_by_255():
+    torch.manual_seed(0)
+    net = QNetwork(6)
+    x = _frames(B, seed=1)
+    with torch.no_grad():
+        out = net(x)
+        ref = _reference_forward(net, x.float() / 255.0)
+        unscaled = _reference_forward(net, x.float())
+    torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-6)
+    assert not torch.allclose(out, unscaled, rtol=1e-3, atol=1e-3)
+
+
+def test_uint8_255_equals_float_one_past_the_scaling():
+    torch.manual_seed(0)
+    net = QNetwork(6)
+    white = torch.full((1, 4, 84, 84), 255, dtype=torch.uint8)
+    with torch.no_grad():
+        out = net(white)
+        # Bypass the scaling: feed 1.0 straight into the convolutions.
+        ones = torch.ones(1, 4, 84, 84)
+        past_scaling = net.head(net.torso.fc(net.torso.convs(ones)))
+        black = net(torch.zeros(1, 4, 84, 84, dtype=torch.uint8))
+    torch.testing.assert_close(out, past_scaling, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(out, _reference_forward(net, ones), rtol=1e-5, atol=1e-6)
+    assert not torch.allclose(out, black)  # the input does reach the output
+
+
+def test_batch_items_are_independent():
+    net = QNetwork(6)
+    x = _frames(3, seed=2)
+    with torch.no_grad():
+        together = net(x)
+        alone = torch.cat([net(x[i:i + 1]) for i in range(3)])
+    torch.testing.assert_close(together, alone, rtol=1e-5, atol=1e-6)
+
+
+# --------------------------------------------------------------------------- init
+def _fan_in(m: nn.Module) -> int:
+    if isinstance(m, nn.Conv2d):
+        return m.in_channels * m.kernel_size[0] * m.kernel_size[1]
+    return m.in_features
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_default_init_within_torch7_bounds(seed):
+    """Torch7's default (DeepMind's code): weights and biases uniform in +-1/sqrt(fan_in)."""
+    torch.manual_seed(seed)
+    net = QNetwork(18)
+    layers = [m for m in net.modules() if isinstance(m, (nn.Conv2d, nn.Linear))]
+    fan_ins = [_fan_in(m) for m in layers]
+    assert fan_ins == [4 * 8 * 8, 32 * 4 * 4, 64 * 3 * 3, 3136, 512]
+    for m, fan_in in zip(layers, fan_ins):
+        bound = 1.0 / math.sqrt(fan_in)
+        for name, p in (("weight", m.weight), ("bias", m.bias)):
+            assert p.abs().max().item() <= bound * (1 + 1e-6), (m, name)
+            if p.numel() >= 1000:
+                # Uniform on [-b, b]: it reaches near the bound, mean 0, std b / sqrt(3)
+                # (so the scale is the Torch7 one, not something much smaller).
+                assert p.abs().max().item() >= 0.95 * bound, (m, name)
+                assert abs(p.mean().item()) < 0.1 * bound, (m, name)
+                assert p.std().item() == pytest.approx(bound / math.sqrt(3), rel=0.05), (m, name)
+
+
+def test_same_seed_same_init_different_seed_different_init():
+    torch.manual_seed(3)
+    a = QNetwork(6)
+    torch.manual_seed(3)
+    b = QNetwork(6)
+    torch.manual_seed(4)
+    c = QNetwork(6)
+    for pa, pb, pc in zip(a.parameters(), b.parameters(), c.parameters()):
+        assert torch.equal(pa, pb)
+        assert not torch.equal(pa, pc)
+
+
+def test_gradients_reach_every_parameter():
+    net = QNetwork(6)
+    net(_frames()).sum().backward()
+    for name, p in net.named_parameters():
+        assert p.grad is not None and p.grad.abs().sum() > 0, name

@@ -1,0 +1,120 @@
+"""Tests for atari_dqn.schedules: the linear (Nature) and exponential (report) epsilon decays."""
+
+import math
+
+import pytest
+
+from atari_dqn.config import FIELDS
+from atari_dqn.schedules import SCHEDULES, epsilon_at, exponential_epsilon, linear_epsilon
+
+START, END, DECAY = 1.0, 0.1, 1_000_000
+GRID = list(range(0, 2 * DECAY + 1, DECAY // 40))
+
+
+# --- linear -----------------------------------------------------------------------------------------
+
+def test_linear_starts_at_start():
+    assert linear_epsilon(0, START, END, DECAY) == START
+    assert linear_epsilon(0, 0.7, 0.2, 10) == 0.7
+
+
+def test_linear_reaches_end_at_decay_frames_and_stays():
+    for frames in (DECAY, DECAY + 1, 2 * DECAY, 50_000_000):
+        assert linear_epsilon(frames, START, END, DECAY) == pytest.approx(END, abs=1e-12)
+    assert linear_epsilon(DECAY, 1.0, 0.0, DECAY) == 0.0
+
+
+def test_linear_midpoint_is_exact():
+    assert linear_epsilon(DECAY // 2, START, END, DECAY) == pytest.approx(0.55, abs=1e-12)
+    assert linear_epsilon(500, 1.0, 0.0, 1000) == 0.5
+    assert linear_epsilon(250, 1.0, 0.0, 1000) == 0.75
+
+
+def test_linear_is_linear_in_between():
+    for frames in (1, 123_456, 700_000, 999_999):
+        expected = START + (END - START) * frames / DECAY
+        assert linear_epsilon(frames, START, END, DECAY) == pytest.approx(expected, abs=1e-12)
+
+
+def test_linear_is_monotone():
+    values = [linear_epsilon(f, START, END, DECAY) for f in GRID]
+    assert all(a >= b for a, b in zip(values, values[1:]))
+    decaying = [linear_epsilon(f, START, END, DECAY) for f in GRID if f <= DECAY]
+    assert all(a > b for a, b in zip(decaying, decaying[1:])), "strictly decreasing during the decay"
+    assert all(END - 1e-12 <= v <= START for v in values)
+
+
+# --- exponential ------------------------------------------------------------------------------------
+
+def test_exponential_starts_at_start():
+    assert exponential_epsilon(0, START, END, DECAY) == START
+    assert exponential_epsilon(0, 0.7, 0.2, 10) == 0.7
+
+
+def test_exponential_reaches_end_exactly_and_stays():
+    for frames in (DECAY, DECAY + 1, 2 * DECAY, 50_000_000):
+        assert exponential_epsilon(frames, START, END, DECAY) == END
+    assert exponential_epsilon(10, 0.7, 0.2, 10) == 0.2
+
+
+def test_exponential_is_geometric():
+    # log(epsilon) is linear in the frame count ...
+    for frames in (1, 250_000, 500_000, 750_000, 999_999):
+        expected = math.log(START) + (math.log(END) - math.log(START)) * frames / DECAY
+        assert math.log(exponential_epsilon(frames, START, END, DECAY)) == pytest.approx(expected, abs=1e-12)
+    # ... so the midpoint is the geometric mean, and equal steps multiply by the same ratio
+    assert exponential_epsilon(DECAY // 2, START, END, DECAY) == pytest.approx(math.sqrt(START * END), rel=1e-12)
+    step = DECAY // 10
+    ratios = [exponential_epsilon(f + step, START, END, DECAY) / exponential_epsilon(f, START, END, DECAY)
+              for f in range(0, DECAY - step + 1, step)]
+    assert ratios == pytest.approx([(END / START) ** 0.1] * len(ratios), rel=1e-9)
+
+
+def test_exponential_differs_from_linear():
+    middle = exponential_epsilon(DECAY // 2, START, END, DECAY)
+    assert middle == pytest.approx(0.31622776601683794, rel=1e-12)
+    assert middle < linear_epsilon(DECAY // 2, START, END, DECAY)
+
+
+def test_exponential_is_monotone():
+    values = [exponential_epsilon(f, START, END, DECAY) for f in GRID]
+    assert all(a >= b for a, b in zip(values, values[1:]))
+    decaying = [exponential_epsilon(f, START, END, DECAY) for f in GRID if f <= DECAY]
+    assert all(a > b for a, b in zip(decaying, decaying[1:]))
+    assert all(END <= v <= START for v in values)
+
+
+@pytest.mark.parametrize("start, end", [(1.0, 0.0), (0.0, 0.5), (0.0, 0.0)])
+def test_exponential_with_a_zero_falls_back_to_linear(start, end):
+    for frames in (0, 1, 250_000, 500_000, 999_999, DECAY, 3 * DECAY):
+        value = exponential_epsilon(frames, start, end, DECAY)
+        assert math.isfinite(value)
+        assert value == pytest.approx(linear_epsilon(frames, start, end, DECAY), abs=1e-12)
+    assert exponential_epsilon(DECAY // 2, 1.0, 0.0, DECAY) == pytest.approx(0.5)
+
+
+def test_exponential_constant_when_start_equals_end():
+    for frames in (0, 1, DECAY // 2, DECAY, 2 * DECAY):
+        assert exponential_epsilon(frames, 0.3, 0.3, DECAY) == pytest.approx(0.3, abs=1e-15)
+
+
+# --- dispatch -----------------------------------------------------------------------------------------
+
+def test_schedules_match_the_config_choices():
+    assert set(SCHEDULES) == set(FIELDS["epsilon_schedule"].metadata["choices"])
+
+
+@pytest.mark.parametrize("frames", [0, 1, 333_333, 500_000, DECAY, 2 * DECAY])
+def test_epsilon_at_dispatches_by_name(frames):
+    assert epsilon_at(frames, "linear", START, END, DECAY) == linear_epsilon(frames, START, END, DECAY)
+    assert epsilon_at(frames, "exponential", START, END, DECAY) == exponential_epsilon(frames, START, END, DECAY)
+
+
+def test_epsilon_at_names_pick_different_curves():
+    assert epsilon_at(DECAY // 2, "linear", START, END, DECAY) == pytest.approx(0.55)
+    assert epsilon_at(DECAY // 2, "exponential", START, END, DECAY) == pytest.approx(math.sqrt(0.1))
+
+
+def test_epsilon_at_unknown_schedule_raises():
+    with pytest.raises((KeyError, ValueError)):
+        epsilon_at(0, "cubic", START, END, DECAY)

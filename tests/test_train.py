@@ -1,0 +1,127 @@
+"""The training loop end to end: learning on the toy game, the replay ratio, the run directory,
+a smoke run on a real ROM through the command line, and a clean stop on SIGINT."""
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from atari_dqn.config import make_config
+from atari_dqn.evaluate import evaluate
+from atari_dqn.toy import CatchVectorEnv
+from atari_dqn.train import Trainer
+
+
+def catch_config(**overrides):
+    """Catch at a test-sized budget: the Nature algorithm, with a faster replay ratio and lr."""
+    steps = overrides.pop("steps", 6_000)
+    values = dict(game="catch", num_envs=4, total_frames=4 * steps, replay_capacity_steps=20_000,
+                  replay_start_steps=500, update_period_steps=1, target_update_period_steps=500,
+                  learning_rate=0.001, epsilon_decay_frames=2 * steps, epsilon_end=0.05,
+                  eval_period_frames=0, log_period_steps=1_000, heldout_states=100,
+                  checkpoint_period_frames=10**9)
+    values.update(overrides)
+    return make_config("nature", values)
+
+
+def rows(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_dqn_solves_catch(tmp_path, cpu):
+    """DQN must reach at least 90% of the best possible return on the built-in pixel game."""
+    config = catch_config()
+    trainer = Trainer(config, tmp_path, cpu, progress=False, tensorboard=False)
+    trainer.run()
+    result = evaluate(trainer.agent.online, config, episodes=20, epsilon=0.0, seed=123)
+    best = CatchVectorEnv(1).best_return
+    assert result.mean >= 0.9 * best, f"mean return {result.mean} < 90% of {best}"
+    # The held-out average max-Q (Nature Fig. 2) rose from its start as the agent learned to catch.
+    q = [float(r["heldout_max_q"]) for r in rows(tmp_path / "train.csv") if r["heldout_max_q"]]
+    assert q[-1] > q[0] + 0.3
+
+
+@pytest.mark.parametrize("num_envs", [1, 3, 8])
+def test_one_update_per_four_agent_steps_whatever_k(tmp_path, cpu, num_envs):
+    config = catch_config(steps=1_200, num_envs=num_envs, batch_size=4, replay_start_steps=100,
+                          update_period_steps=4, target_update_period_steps=200)
+    trainer = Trainer(config, tmp_path, cpu, progress=False, tensorboard=False)
+    syncs = []
+    original = trainer.agent.sync_target
+    trainer.agent.sync_target = lambda: (syncs.append(trainer.counters.updates), original())[1]
+    result = trainer.run()
+    assert result.steps >= 1_200
+    assert result.updates == (result.steps - 100) // 4
+    # The target period is in agent steps: 200 steps = 50 updates.
+    assert syncs == list(range(50, result.updates + 1, 50))
+
+
+def test_run_directory_holds_config_metrics_checkpoint_and_model(tmp_path, cpu):
+    config = catch_config(steps=1_500, batch_size=8, replay_start_steps=200, log_period_steps=500,
+                          checkpoint_period_frames=2_000)
+    Trainer(config, tmp_path, cpu, progress=False, tensorboard=True).run()
+    assert json.loads((tmp_path / "config.json").read_text()) == config.to_dict()
+    episodes = rows(tmp_path / "episodes.csv")
+    assert len(episodes) >= 1_500 // 35 - 4  # Catch episodes are 35 agent steps
+    assert all(-5 <= float(e["score"]) <= 5 and int(e["length_frames"]) == 35 * 4 for e in episodes)
+    train = rows(tmp_path / "train.csv")
+    assert [int(r["steps"]) for r in train] == [500, 1000, 1500]
+    assert train[-1]["loss"] and train[-1]["mean_q"] and train[-1]["heldout_max_q"]
+    # Past the 200-step random warm-up, epsilon follows the linear schedule in frames.
+    assert float(train[0]["epsilon"]) == pytest.approx(1.0 - 0.95 * (500 * 4) / config.epsilon_decay_frames)
+    assert any((tmp_path / "tensorboard").iterdir())
+    assert (tmp_path / "checkpoint.pt").stat().st_size > 0
+    assert (tmp_path / "model.safetensors").stat().st_size > 0
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["steps"] >= 1_500 and summary["protocol"]["name"] == "nature"
+
+
+def _cli(*args, **kwargs):
+    return subprocess.run([sys.executable, "-m", "atari_dqn.cli", *args], capture_output=True, text=True,
+                          **kwargs)
+
+
+def test_real_rom_smoke_train_checkpoint_and_eval(tmp_path):
+    run = tmp_path / "run"
+    train = _cli("train", "--game", "ALE/DemonAttack-v5", "--frames", "8000", "--envs", "2", "--run-dir", str(run),
+                 "--set", "replay_start_steps=1000", "--set", "batch_size=8", "--set", "log_period_steps=500",
+                 "--set", "checkpoint_period_frames=4000", "--set", "eval_period_frames=0", timeout=600)
+    assert train.returncode == 0, train.stderr
+    assert "Traceback" not in train.stderr
+    assert "frames 8,000/8,000" in train.stderr  # plain progress lines when not on a terminal
+    train_rows = rows(run / "train.csv")
+    assert int(train_rows[-1]["updates"]) == (2000 - 1000) // 4
+    assert (run / "model.safetensors").exists() and (run / "checkpoint.pt").exists()
+
+    evaluation = _cli("eval", str(run), "--episodes", "2", "--epsilon", "0.5", timeout=600)
+    assert evaluation.returncode == 0, evaluation.stderr
+    assert "human-normalized" in evaluation.stdout
+    result = json.loads((run / "eval.json").read_text())
+    assert len(result["scores"]) == 2 and result["protocol"]["name"] == "nature"
+    assert result["epsilon"] == 0.5 and all(s >= 0 for s in result["scores"])
+    assert all(0 < n <= 18_000 for n in result["lengths_frames"])
+
+
+def test_sigint_stops_cleanly_with_a_checkpoint(tmp_path):
+    run = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "atari_dqn.cli", "train", "--game", "catch", "--frames", "10M",
+                             "--run-dir", str(run), "--set", "replay_start_steps=200", "--set", "batch_size=4",
+                             "--set", "log_period_steps=100"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while not (run / "train.csv").exists() or len(rows(run / "train.csv")) < 2:
+        assert proc.poll() is None and time.monotonic() < deadline, "training did not start"
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err
+    assert "stopped by SIGINT" in out and "Traceback" not in err
+    assert (run / "checkpoint.pt").exists() and (run / "model.safetensors").exists()
