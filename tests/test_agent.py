@@ -351,6 +351,9 @@ def test_state_dict_in_memory_gives_an_independent_agent():
     a.learn(make_batch(seed=20, returns=(1.0, -1.0), discounts=(0.99, 0.0), actions=(0, 5)))
     b = make_agent(seed=1)
     b.load_state_dict(a.state_dict())
+    shared = [x is y for pa, pb in zip(a.online.parameters(), b.online.parameters(), strict=True)
+              for x, y in zip(a.optimizer.state[pa].values(), b.optimizer.state[pb].values(), strict=True)]
+    assert not any(shared), "b's RMSProp averages are a's tensors"
     batch = make_batch(seed=30, returns=(-1.5, 0.7), discounts=(0.99, 0.99), actions=(4, 1))
     loss_a, _ = a.learn(batch)
     loss_b, _ = b.learn(batch)

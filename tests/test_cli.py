@@ -140,8 +140,6 @@ def test_train_bad_envs(capsys, value):
     assert "--envs" in line
 
 
-@pytest.mark.xfail(strict=True, reason="--frames 1e400: parse_count raises OverflowError, which argparse "
-                                       "does not turn into a usage error, so a traceback escapes")
 def test_train_overflowing_frames(capsys):
     run_error(capsys, "train", "--game", "catch", "--device", "cuda", "--frames", "1e400")
 
@@ -179,8 +177,6 @@ def test_train_existing_default_run_dir_without_force(capsys, tmp_path):
     assert _snapshot(run_dir) == before
 
 
-@pytest.mark.xfail(strict=True, reason="--run-dir naming an existing file: run_dir.iterdir() raises "
-                                       "NotADirectoryError, which escapes as a traceback")
 def test_train_run_dir_is_a_file(capsys, tmp_path):
     path = tmp_path / "notadir"
     path.write_text("keep me")
@@ -237,8 +233,6 @@ def test_train_empty_existing_run_dir_is_fine(recorded, tmp_path):
         main(["train", "--game", "catch", "--device", "cpu", "--run-dir", str(run_dir)])
 
 
-@pytest.mark.xfail(strict=True, reason="--set seed=5 / --set game=pong are silently overwritten by the "
-                                       "--seed (default 0) and --game (default DemonAttack) flags")
 @pytest.mark.parametrize("pair, field, value", [("seed=5", "seed", 5), ("game=pong", "game", "pong")])
 def test_train_set_of_a_flag_setting_is_not_silently_dropped(recorded, tmp_path, capsys, pair, field, value):
     try:
@@ -384,8 +378,6 @@ def test_bench_device_cuda_without_gpu(capsys):
     assert "--device cuda" in line
 
 
-@pytest.mark.xfail(strict=True, reason="bench --seconds nan/inf is accepted, and bench._rate then loops "
-                                       "forever (elapsed >= nan is never true)")
 @pytest.mark.parametrize("value", ["nan", "inf"])
 def test_bench_non_finite_seconds_rejected(capsys, value):
     run_error(capsys, "bench", "--game", "pong", "--seconds", value)

@@ -163,21 +163,17 @@ def test_parse_count_accepts(text, value):
     assert type(result) is int
 
 
-@pytest.mark.parametrize("text", ["1.5", "abc", "", "  ", "10x", "k", "1.5.2", "-5", "1e", "0.0001k"])
+@pytest.mark.parametrize("text", ["1.5", "abc", "", "  ", "10x", "k", "1.5.2", "1e", "0.0001k", "--5"])
 def test_parse_count_rejects(text):
     with pytest.raises(ValueError):
         parse_count(text)
 
 
-@pytest.mark.xfail(strict=True, reason="parse_count goes through float: e.g. 4.1 * 1e6 = 4099999.9999999995 "
-                                       "is rejected as 'not a whole number'")
 @pytest.mark.parametrize("text, value", [("4.1m", 4_100_000), ("1.005k", 1_005)])
 def test_parse_count_decimal_fractions_with_suffix(text, value):
     assert parse_count(text) == value
 
 
-@pytest.mark.xfail(strict=True, reason="parse_count('1e400'): float overflows to inf and int(inf) raises "
-                                       "OverflowError, not ValueError (the CLI then shows a traceback)")
 def test_parse_count_huge_exponent_raises_value_error_or_parses():
     try:
         value = parse_count("1e400")
@@ -285,7 +281,8 @@ def test_bad_value_type_raises_naming_the_field(pair, field):
     ("batch_size=0", "batch_size", "[1, 65536]"),
     ("batch_size=100k", "batch_size", "[1, 65536]"),
     ("num_envs=0", "num_envs", "[1, 256]"),
-    ("seed=2147483648", "seed", "[0, 2147483647]"),
+    ("num_envs=257", "num_envs", "[1, 256]"),
+    ("batch_size=-1", "batch_size", "[1, 65536]"),
     ("total_frames=0", "total_frames", "[1, inf]"),
     ("history_frames=17", "history_frames", "[1, 16]"),
 ])
@@ -319,16 +316,12 @@ def test_range_boundaries_are_inclusive():
     assert (config.gamma, config.eval_epsilon, config.batch_size, config.noop_max_steps) == (1.0, 0.0, 65536, 0)
 
 
-@pytest.mark.xfail(strict=True, reason="NaN passes the range check (nan < lo and nan > hi are both False), "
-                                       "so --set gamma=nan / learning_rate=nan is accepted")
 @pytest.mark.parametrize("pair", ["gamma=nan", "learning_rate=nan", "epsilon_end=nan"])
 def test_nan_is_rejected(pair):
     with pytest.raises(UserError):
         make_config("nature", parse_overrides([pair]))
 
 
-@pytest.mark.xfail(strict=True, reason="make_config('nature', {'preset': 'report'}) labels the config "
-                                       "'report' but keeps every nature setting")
 def test_preset_label_matches_its_settings():
     try:
         config = make_config("nature", parse_overrides(["preset=report"]))

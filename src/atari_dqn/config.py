@@ -157,12 +157,11 @@ def _check_value(f: dataclasses.Field, value: Any) -> None:
     expected = {"int": int, "float": (int, float), "bool": bool, "str": str}[kind]
     if not isinstance(value, expected) or (kind in ("int", "float") and isinstance(value, bool)):
         raise UserError(f"{f.name}: expected a {kind}, got {value!r}")
-    if kind == "float" and not math.isfinite(value):
-        raise UserError(f"{f.name}: {value!r} is not a finite number")
     if meta.get("choices") and value not in meta["choices"]:
         raise UserError(f"{f.name}: {value!r} is not one of {', '.join(meta['choices'])}")
     lo, hi = meta.get("min"), meta.get("max")
-    if (lo is not None and value < lo) or (hi is not None and value > hi):
+    finite = kind != "float" or math.isfinite(value)
+    if not finite or (lo is not None and value < lo) or (hi is not None and value > hi):
         bounds = f"[{lo if lo is not None else '-inf'}, {hi if hi is not None else 'inf'}]"
         raise UserError(f"{f.name}: {value!r} is out of range {bounds}")
 
