@@ -78,3 +78,29 @@ def test_make_env_builds_the_configured_game(evaluation):
     assert obs.shape == (3, 4, 84, 84) and env.num_actions == 4
     env.close()
     assert isinstance(make_env(make_config("nature", {"game": "catch"}), 2), CatchVectorEnv)
+
+
+@pytest.mark.parametrize("game", ["demon_attack", "catch"])
+def test_an_episode_is_determined_by_its_seed_and_actions(game):
+    """The basis of exact resume: a masked reset with a seed, then the same actions, gives the same
+    frames, whatever the other envs do (sticky actions included)."""
+    config = make_config("nature", {"game": game, "protocol": "sticky"})
+    rng = np.random.default_rng(7)
+    a = make_env(config, 2)
+    a.reset(np.array([1, 2]))
+    for _ in range(30):
+        a.step(rng.integers(0, a.num_actions, size=2))
+    mask = np.array([False, True])
+    first, _ = a.reset(np.array([99]), mask=mask)
+    actions = rng.integers(0, a.num_actions, size=(120, 2))
+    trajectory = [a.step(act)[0][1] for act in actions]
+
+    b = make_env(config, 2)
+    other, _ = b.reset(np.array([5, 99]))
+    assert np.array_equal(other[1], first[1])
+    partner = rng.integers(0, b.num_actions, size=120)
+    for act, expected, p in zip(actions, trajectory, partner):
+        obs = b.step(np.array([p, act[1]]))[0]
+        assert np.array_equal(obs[1], expected)
+    a.close()
+    b.close()

@@ -2,11 +2,13 @@
 
 The interface (shared with the built-in toy game, `toy.CatchVectorEnv`):
 
-    reset(seed) -> obs (K, history, 84, 84) uint8 newest frame last, info {"lives": (K,) int32}
+    reset(seeds, mask=None) -> obs (K, history, 84, 84) uint8 newest frame last, info {"lives": (K,) int32}
     step(actions) -> obs, raw reward (K,) float32, terminated (K,) bool, truncated (K,) bool, info
 
-with "next step" autoreset: after an env returns terminated or truncated, its next step ignores
-the action, starts a new episode and returns the first observation of that episode.
+`reset` with a boolean `mask` starts new episodes in those envs only, one seed each, and leaves
+the others as they are. The loops reset every env whose episode ended right after the step that
+ended it, with a seed derived from (run seed, env, episode number): an episode is then fully
+determined by its seed and its actions, which is what makes an exact resume possible.
 
 ale-py does the Atari preprocessing in C++: action repeat with a max over the last two frames,
 84x84 grayscale, the 4-frame stack and up to 30 no-op actions at the start of an episode. It is
@@ -55,7 +57,8 @@ class VectorEnv(Protocol):
     num_envs: int
     num_actions: int
 
-    def reset(self, seed: int) -> tuple[np.ndarray, dict[str, np.ndarray]]: ...
+    def reset(self, seed: int | np.ndarray, mask: np.ndarray | None = None
+              ) -> tuple[np.ndarray, dict[str, np.ndarray]]: ...
 
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
                                                  dict[str, np.ndarray]]: ...
@@ -78,12 +81,17 @@ class AtariEnv:
             max_num_frames_per_episode=max_episode_frames,
             frameskip=action_repeat_frames, stack_num=history_frames, noop_max=noop_max_steps,
             episodic_life=False, life_loss_info=False, reward_clipping=False,
-            use_fire_reset=False, autoreset_mode="NextStep")
+            autoreset_mode="NextStep")
         self.num_envs = num_envs
         self.num_actions = int(self._env.single_action_space.n)
 
-    def reset(self, seed: int) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-        obs, info = self._env.reset(seed=seed)
+    def reset(self, seed: int | np.ndarray, mask: np.ndarray | None = None
+              ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        seeds = seed if np.isscalar(seed) else np.asarray(seed, dtype=np.int64)
+        if mask is None:
+            obs, info = self._env.reset(seed=seeds)
+        else:
+            obs, info = self._env.reset(seed=seeds, options={"reset_mask": np.asarray(mask, dtype=bool)})
         return obs, {"lives": info["lives"]}
 
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
@@ -93,6 +101,12 @@ class AtariEnv:
 
     def close(self) -> None:
         self._env.close()
+
+
+def episode_seeds(run_seed: int, envs: np.ndarray, episodes: np.ndarray) -> np.ndarray:
+    """The seed of episode `episodes[i]` of env `envs[i]`: a hash of (run seed, env, episode)."""
+    return np.array([np.random.SeedSequence([run_seed, int(k), int(e)]).generate_state(1)[0] & 0x7FFFFFFF
+                     for k, e in zip(envs, episodes)], dtype=np.int64)
 
 
 def make_env(config: Config, num_envs: int, *, evaluation: bool = False, protocol: str | None = None

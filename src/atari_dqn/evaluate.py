@@ -15,7 +15,7 @@ import torch
 
 from atari_dqn.agent import epsilon_greedy
 from atari_dqn.config import Config
-from atari_dqn.envs import PROTOCOLS, make_env
+from atari_dqn.envs import PROTOCOLS, episode_seeds, make_env
 from atari_dqn.networks import QNetwork
 
 MAX_EVAL_ENVS = 8
@@ -55,26 +55,26 @@ def evaluate(network: QNetwork, config: Config, *, episodes: int, epsilon: float
     done_count = np.zeros(num_envs, dtype=np.int64)
     score = np.zeros(num_envs)
     length = np.zeros(num_envs, dtype=np.int64)
-    resetting = np.zeros(num_envs, dtype=bool)
     was_training = network.training
     network.eval()
     try:
-        obs, _ = env.reset(seed=seed)
+        obs, _ = env.reset(episode_seeds(seed, np.arange(num_envs), done_count))
         while (done_count < quotas).any():
             actions = epsilon_greedy(network, obs, epsilon, rng, device)
             obs, reward, terminated, truncated, _ = env.step(actions)
-            stepped = ~resetting
-            score += np.where(stepped, reward, 0.0)
-            length += stepped
-            ended = stepped & (terminated | truncated)
-            for k in np.flatnonzero(ended):
-                if done_count[k] < quotas[k]:
-                    scores.append(float(score[k]))
-                    lengths.append(int(length[k]) * config.action_repeat_frames)
+            score += reward
+            length += 1
+            ended = terminated | truncated
+            if ended.any():
+                envs = np.flatnonzero(ended)
+                for k in envs:
+                    if done_count[k] < quotas[k]:
+                        scores.append(float(score[k]))
+                        lengths.append(int(length[k]) * config.action_repeat_frames)
                     done_count[k] += 1
-                score[k] = 0.0
-                length[k] = 0
-            resetting = ended
+                score[envs] = 0.0
+                length[envs] = 0
+                obs, _ = env.reset(episode_seeds(seed, envs, done_count[envs]), mask=ended)
     finally:
         env.close()
         network.train(was_training)

@@ -20,10 +20,13 @@ and the paddle moves before the ball on each of them, so the paddle can cross
 the whole board in time: every ball is catchable from any paddle position. On
 the terminal frame the landed ball is drawn (over the paddle when caught).
 
-Autoreset follows ale-py's vector env ("next step" semantics): after a step
-that returned terminated or truncated for env k, the next ``step`` ignores env
-k's action, starts a new episode and returns its first observation (older
-stack slots zero) with reward 0, terminated and truncated False and full lives.
+Resets, like ale-py's vector env: ``reset(seed, mask)`` starts new episodes in the
+envs of ``mask`` only, each from its own seed, so an episode is reproducible from
+its seed and its actions. Without an explicit reset, autoreset has "next step"
+semantics: after a step that returned terminated or truncated for env k, the next
+``step`` ignores env k's action, starts a new episode and returns its first
+observation (older stack slots zero) with reward 0, terminated and truncated
+False and full lives.
 """
 
 from __future__ import annotations
@@ -85,12 +88,26 @@ class CatchVectorEnv:
         self._stack = np.zeros((k, history_frames, FRAME_SIZE, FRAME_SIZE), dtype=np.uint8)
         self._rngs: list[np.random.Generator] = []
 
-    def reset(self, seed: int) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-        """Start a new episode in every env; env k draws from ``default_rng([seed, k])``."""
-        self._rngs = [np.random.default_rng([seed, k]) for k in range(self.num_envs)]
-        self._start_episodes(self._env_index)
-        self._stack[:] = 0
-        self._stack[:, -1] = self._render()
+    def reset(self, seed: int | np.ndarray, mask: np.ndarray | None = None
+              ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """Start a new episode in every env, or only in the envs of the boolean `mask`.
+
+        `seed` is an int (env k then draws from ``default_rng([seed, k])``) or one seed per env
+        being reset. A partial reset needs a full one first; the other envs are left untouched.
+        """
+        envs = self._env_index if mask is None else np.flatnonzero(mask)
+        if mask is not None and not self._rngs:
+            raise RuntimeError("a partial reset needs a full reset first")
+        if not self._rngs:
+            self._rngs = [np.random.default_rng([0, k]) for k in range(self.num_envs)]
+        seeds = [[int(seed), int(k)] for k in envs] if np.isscalar(seed) else [int(s) for s in np.asarray(seed)]
+        if len(seeds) != len(envs):
+            raise ValueError(f"expected {len(envs)} seeds, got {len(seeds)}")
+        for k, env_seed in zip(envs, seeds):
+            self._rngs[k] = np.random.default_rng(env_seed)
+        self._start_episodes(envs)
+        self._stack[envs] = 0
+        self._stack[envs, -1] = self._render()[envs]
         return self._stack.copy(), {"lives": self.balls_left.astype(np.int32)}
 
     def step(

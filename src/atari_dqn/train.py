@@ -1,7 +1,8 @@
 """The training loop: wires env, replay memory and agent together and decides when things happen.
 
-Each iteration steps all K envs once (K agent steps, minus envs that are starting a new episode),
-stores the transitions, then runs however many updates are due so that there is one update per
+Each iteration steps all K envs once (K agent steps), stores the transitions, starts new
+episodes where one ended (seeded, so each episode can be replayed), then runs however many
+updates are due so that there is one update per
 `update_period_steps` agent steps in total, whatever K is. No algorithm lives here.
 """
 
@@ -21,7 +22,7 @@ import torch
 from atari_dqn import checkpoint
 from atari_dqn.agent import Agent
 from atari_dqn.config import Config, save_config
-from atari_dqn.envs import PROTOCOLS, VectorEnv, make_env
+from atari_dqn.envs import PROTOCOLS, VectorEnv, episode_seeds, make_env
 from atari_dqn.evaluate import evaluate
 from atari_dqn.metrics import MetricsWriter
 from atari_dqn.progress import Progress
@@ -109,12 +110,16 @@ class Trainer:
 
     # ----------------------------------------------------------------- the loop
     def _start_episodes(self) -> None:
-        obs, info = self.env.reset(seed=self.config.seed)
-        self.replay.add_first(np.arange(self.num_envs), obs)
+        k = self.num_envs
+        self.episode_index = np.zeros(k, dtype=np.int64)  # episodes each env has started, minus one
+        obs, info = self.env.reset(episode_seeds(self.config.seed, np.arange(k), self.episode_index))
+        self.replay.add_first(np.arange(k), obs)
         self.obs, self.lives = obs, info["lives"]
-        self.resetting = np.zeros(self.num_envs, dtype=bool)
-        self.score = np.zeros(self.num_envs)
-        self.length = np.zeros(self.num_envs, dtype=np.int64)
+        self.score = np.zeros(k)
+        self.length = np.zeros(k, dtype=np.int64)  # agent steps into the current episode
+        # The actions of the current episodes: with their seeds they let a resume replay them exactly.
+        steps_cap = self.config.max_episode_frames // self.config.action_repeat_frames + 2
+        self.action_log = np.zeros((k, steps_cap), dtype=np.uint8)
 
     def run(self, until_steps: int | None = None) -> TrainResult:
         """Train until `total_frames` (or `until_steps` agent steps, or a stop signal)."""
@@ -124,7 +129,7 @@ class Trainer:
         all_envs = np.arange(self.num_envs)
         if not hasattr(self, "obs"):
             self._start_episodes()
-        obs, lives, resetting, score, length = self.obs, self.lives, self.resetting, self.score, self.length
+        obs, lives, score, length, action_log = self.obs, self.lives, self.score, self.length, self.action_log
         progress = Progress(c.total_frames, self.frames) if self.show_progress else None
         loss_sum = torch.zeros((), device=self.device)
         q_sum = torch.zeros((), device=self.device)
@@ -139,27 +144,22 @@ class Trainer:
             while n.steps < stop_steps and not stop:
                 epsilon = self.epsilon()
                 actions = agent.act(obs, epsilon)
+                if length.max() >= action_log.shape[1]:
+                    action_log = self.action_log = np.pad(action_log, ((0, 0), (0, action_log.shape[1])))
+                action_log[all_envs, length] = actions
                 obs, reward, terminated, truncated, info = env.step(actions)
 
-                # What happened, per env: an env that was resetting has just started an episode.
-                stepped = ~resetting
-                ended = stepped & (terminated | truncated)
-                life_lost = stepped & (info["lives"] < lives)
-                terminal = stepped & (terminated | (life_lost & self.protocol.life_loss_terminal))
+                ended = terminated | truncated
+                life_lost = info["lives"] < lives
+                terminal = terminated | (life_lost & self.protocol.life_loss_terminal)
                 learn_reward = np.clip(reward, -1.0, 1.0) if c.clip_rewards else reward
-                if resetting.any():
-                    idx = np.flatnonzero(stepped)
-                    replay.add_step(idx, actions[idx], learn_reward[idx], terminal[idx], ended[idx], obs[idx, -1])
-                    replay.add_first(np.flatnonzero(resetting), obs[resetting])
-                else:
-                    replay.add_step(all_envs, actions, learn_reward, terminal, ended, obs[:, -1])
-                score += np.where(stepped, reward, 0.0)
-                length += stepped
-                n.steps += int(stepped.sum())
-                if ended.any():
-                    self._episodes_ended(np.flatnonzero(ended), score, length)
-                resetting = ended
+                replay.add_step(all_envs, actions, learn_reward, terminal, ended, obs[:, -1])
+                score += reward
+                length += 1
+                n.steps += self.num_envs
                 lives = info["lives"]
+                if ended.any():
+                    obs, lives = self._next_episodes(ended, score, length)
 
                 # Learning: as many updates as are due at the paper's replay ratio.
                 if n.steps >= c.replay_start_steps:
@@ -200,7 +200,7 @@ class Trainer:
                 if progress is not None:
                     progress.update(self.frames, self.recent_mean, epsilon)
 
-            self.obs, self.lives, self.resetting, self.score, self.length = obs, lives, resetting, score, length
+            self.obs, self.lives = obs, lives
             stopped = bool(stop)
             if progress is not None:
                 progress.update(self.frames, self.recent_mean, epsilon, force=True)
@@ -212,9 +212,10 @@ class Trainer:
                       flush=True)
         return TrainResult(self.frames, n.steps, n.updates, n.episodes, stopped, self.run_dir)
 
-    def _episodes_ended(self, envs: np.ndarray, score: np.ndarray, length: np.ndarray) -> None:
-        """Log the finished episodes (a rare event) and clear their running score."""
-        n = self.counters
+    def _next_episodes(self, ended: np.ndarray, score: np.ndarray, length: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray]:
+        """Log the finished episodes (a rare event) and start the next ones in those envs."""
+        n, envs = self.counters, np.flatnonzero(ended)
         for k in envs:
             self.metrics.episode({"frames": self.frames, "steps": n.steps, "updates": n.updates, "env": int(k),
                                   "score": float(score[k]),
@@ -224,6 +225,10 @@ class Trainer:
         score[envs] = 0.0
         length[envs] = 0
         self.recent_mean = float(np.mean(self.recent_scores))
+        self.episode_index[envs] += 1
+        obs, info = self.env.reset(episode_seeds(self.config.seed, envs, self.episode_index[envs]), mask=ended)
+        self.replay.add_first(envs, obs[envs])
+        return obs, info["lives"]
 
     def finish(self) -> None:
         """Save the checkpoint and the model file, close files and the env."""
