@@ -28,8 +28,13 @@ A = 6
 CPU = torch.device("cpu")
 
 
-def make_agent(seed: int = 0, num_actions: int = A, **overrides) -> Agent:
-    return Agent(num_actions, make_config(overrides={"seed": seed, **overrides}), CPU)
+def make_agent(seed: int = 0, num_actions: int = A, precision: str = "fp32", **overrides) -> Agent:
+    """Float32 unless asked: `auto` would pick bfloat16 on CPUs with AMX, so results would depend
+    on the machine. The main learning tests run in both precisions."""
+    return Agent(num_actions, make_config(overrides={"seed": seed, "precision": precision, **overrides}), CPU)
+
+
+PRECISIONS = pytest.mark.parametrize("precision", ["fp32", "bf16"])
 
 
 def states(n: int, seed: int) -> np.ndarray:
@@ -70,8 +75,9 @@ def set_target_head_bias(agent: Agent) -> None:
 
 
 # --------------------------------------------------------------------------- the TD target
-def test_learn_minimises_summed_huber_of_td_error_against_the_target_network():
-    agent = make_agent(seed=0, learning_rate=0.001, rmsprop_gradient_momentum=0.9,
+@PRECISIONS
+def test_learn_minimises_summed_huber_of_td_error_against_the_target_network(precision):
+    agent = make_agent(seed=0, precision=precision, learning_rate=0.001, rmsprop_gradient_momentum=0.9,
                        rmsprop_squared_gradient_momentum=0.8, rmsprop_min_squared_gradient=0.02)
     set_target_head_bias(agent)
     batch = make_batch()
@@ -120,8 +126,9 @@ def test_learn_minimises_summed_huber_of_td_error_against_the_target_network():
     assert all(p.grad is None for p in agent.target.parameters())
 
 
-def test_discount_zero_ignores_the_next_state():
-    base = make_agent(seed=1)
+@PRECISIONS
+def test_discount_zero_ignores_the_next_state(precision):
+    base = make_agent(seed=1, precision=precision)
     set_target_head_bias(base)
     first = states(2, 7)
     other = 255 - first
@@ -152,8 +159,9 @@ def test_discount_zero_loss_is_huber_of_return_minus_q():
 
 
 # --------------------------------------------------------------------------- the target network
-def test_target_network_is_frozen_during_learn_and_equal_to_online_after_sync():
-    agent = make_agent(seed=3)
+@PRECISIONS
+def test_target_network_is_frozen_during_learn_and_equal_to_online_after_sync(precision):
+    agent = make_agent(seed=3, precision=precision)
     assert all_equal(params(agent.target), params(agent.online))  # starts as a copy
     assert not any(p.requires_grad for p in agent.target.parameters())
     target0, online0 = params(agent.target), params(agent.online)
@@ -175,9 +183,10 @@ def test_target_network_is_frozen_during_learn_and_equal_to_online_after_sync():
     assert not all_equal(params(agent.online), online1)
 
 
-def test_repeated_learn_on_one_batch_drives_the_loss_down():
+@PRECISIONS
+def test_repeated_learn_on_one_batch_drives_the_loss_down(precision):
     # The Nature settings but 4x the learning rate, so that six steps show a clear trend.
-    agent = make_agent(seed=4, learning_rate=0.001)
+    agent = make_agent(seed=4, precision=precision, learning_rate=0.001)
     batch = make_batch(seed=6)
     losses = [agent.learn(batch)[0].item() for _ in range(6)]
     assert all(np.isfinite(losses))
@@ -196,6 +205,13 @@ def test_optimizer_uses_the_config_settings():
     assert group["min_squared_gradient"] == 0.03
     assert {id(p) for p in group["params"]} == {id(p) for p in agent.online.parameters()}
     assert agent.gamma == 0.99
+
+
+def test_precision_setting_reaches_the_networks():
+    assert make_agent(precision="fp32").online.bf16 is False
+    bf16 = make_agent(precision="bf16")
+    assert bf16.online.bf16 is True and bf16.target.bf16 is True
+    assert all(p.dtype == torch.float32 for p in bf16.online.parameters())  # weights stay float32
 
 
 def test_history_frames_sets_the_input_channels():
@@ -314,15 +330,16 @@ def _assert_same_future(a: Agent, b: Agent) -> None:
         np.testing.assert_array_equal(a.act(obs, eps), b.act(obs, eps))
 
 
-def test_state_dict_through_bytes_to_a_new_agent_continues_bit_for_bit():
-    a = make_agent(seed=0)
+@PRECISIONS
+def test_state_dict_through_bytes_to_a_new_agent_continues_bit_for_bit(precision):
+    a = make_agent(seed=0, precision=precision)
     _advance(a)
     buf = io.BytesIO()
     torch.save(a.state_dict(), buf)
     buf.seek(0)
     state = torch.load(buf, weights_only=True)
 
-    b = make_agent(seed=1)
+    b = make_agent(seed=1, precision=precision)
     assert not all_equal(params(a.online), params(b.online))  # a different agent before loading
     b.load_state_dict(state)
     assert all_equal(params(a.online), params(b.online))
@@ -340,12 +357,6 @@ def test_state_dict_to_a_new_agent_from_a_snapshot_continues_bit_for_bit():
     _assert_same_future(snapshot, b)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "BUG: Agent.load_state_dict passes the optimizer state to torch's Optimizer.load_state_dict, "
-    "which keeps the very same mean_grad/mean_square tensors when dtype and device match, so an "
-    "agent loaded from another live agent's state_dict shares its RMSProp averages: each learn on "
-    "one silently updates the other's. Fix: deep-copy the state in Agent.load_state_dict (or "
-    "return copies from Agent.state_dict)"))
 def test_state_dict_in_memory_gives_an_independent_agent():
     a = make_agent(seed=0)
     a.learn(make_batch(seed=20, returns=(1.0, -1.0), discounts=(0.99, 0.0), actions=(0, 5)))

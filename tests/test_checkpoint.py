@@ -209,10 +209,6 @@ def test_save_model_that_crashes_keeps_the_previous_model(tmp_path, monkeypatch)
     assert listing(tmp_path) == ["model.safetensors"]
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "BUG (minor): atomic_write renames a tempfile.mkstemp file, which is created 0600, so every "
-    "checkpoint and model file ends up owner-only instead of 0666 & ~umask like a normal open(); "
-    "fix: os.chmod(tmp, 0o666 & ~umask) (or the old file's mode) before the rename"))
 def test_saved_files_get_the_usual_permissions(tmp_path):
     old = os.umask(0o022)
     try:

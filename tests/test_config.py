@@ -88,6 +88,7 @@ def test_report_preset_changes_exactly_its_deviations():
         "batch_size": 64,
         "rmsprop_squared_gradient_momentum": 0.99,
         "rmsprop_min_squared_gradient": 1e-8,
+        "rmsprop_centered": False,  # the report used plain (torch) RMSprop
         "epsilon_schedule": "exponential",
         "eval_episodes": 10,
         "eval_epsilon": 0.01,

@@ -14,7 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from atari_dqn.networks import NatureTorso, QHead, QNetwork
+from atari_dqn.networks import NatureTorso, QHead, QNetwork, cpu_has_amx_bf16, use_bf16
 
 B = 2  # tiny batches: the machine is shared
 
@@ -185,3 +185,31 @@ def test_gradients_reach_every_parameter():
     net(_frames()).sum().backward()
     for name, p in net.named_parameters():
         assert p.grad is not None and p.grad.abs().sum() > 0, name
+
+
+# --------------------------------------------------------------------------- bfloat16 option
+def test_bf16_network_matches_fp32_within_bfloat16_precision():
+    torch.manual_seed(0)
+    fp32 = QNetwork(6)
+    torch.manual_seed(0)
+    bf16 = QNetwork(6, bf16=True)
+    assert all(p.dtype == torch.float32 for p in bf16.parameters())  # weights stay float32
+    for a, b in zip(fp32.parameters(), bf16.parameters(), strict=True):
+        assert torch.equal(a, b)  # same init, only the layout differs
+    x = _frames(B, seed=3)
+    with torch.no_grad():
+        q32, q16 = fp32(x), bf16(x)
+    assert q16.shape == (B, 6) and q16.dtype == torch.float32  # the head runs in float32
+    scale = q32.abs().max().item()
+    assert (q16 - q32).abs().max().item() <= 0.05 * scale + 1e-3
+    # Loading fp32 weights into a bf16 network (and back) works: same keys and shapes.
+    bf16.load_state_dict(fp32.state_dict())
+    fp32.load_state_dict(bf16.state_dict())
+
+
+def test_use_bf16_resolves_the_precision_setting():
+    cpu = torch.device("cpu")
+    assert use_bf16("fp32", cpu) is False
+    assert use_bf16("bf16", cpu) is True
+    assert use_bf16("auto", cpu) is cpu_has_amx_bf16()
+    assert use_bf16("auto", torch.device("cuda")) is False  # auto means bf16 only on AMX CPUs

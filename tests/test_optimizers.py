@@ -255,10 +255,6 @@ def test_variance_estimate_is_never_negative_with_equal_momenta():
     assert torch.isfinite(p).all()
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "BUG: with squared_gradient_momentum > gradient_momentum (the 'report' preset: 0.99 vs 0.95, "
-    "min_squared_gradient 1e-8) g2 - g^2 goes negative after ~5 steps of a same-sign gradient, "
-    "sqrt(negative + 1e-8) is NaN and the weights become NaN; clamp g2 - g^2 at 0 before adding c"))
 def test_report_preset_settings_stay_finite_on_a_constant_gradient():
     from atari_dqn.config import make_config
 

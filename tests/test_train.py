@@ -75,7 +75,7 @@ def test_run_directory_holds_config_metrics_checkpoint_and_model(tmp_path, cpu):
     train = rows(tmp_path / "train.csv")
     assert [int(r["steps"]) for r in train] == [500, 1000, 1500]
     assert train[-1]["loss"] and train[-1]["mean_q"] and train[-1]["heldout_max_q"]
-    # Past the 200-step random warm-up, epsilon follows the linear schedule in frames.
+    # Past the 200-step random warm-up, epsilon follows the linear schedule in frames (2,000 at step 500).
     assert float(train[0]["epsilon"]) == pytest.approx(1.0 - 0.95 * (500 * 4) / config.epsilon_decay_frames)
     assert any((tmp_path / "tensorboard").iterdir())
     assert (tmp_path / "checkpoint.pt").stat().st_size > 0

@@ -48,15 +48,16 @@ class Agent:
         self.num_actions = num_actions
         self.device = device
         self.gamma = config.gamma
-        torch.manual_seed(config.seed)
-        self.online = QNetwork(num_actions, config.history_frames,
-                               bf16=use_bf16(config.precision, device)).to(device)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(config.seed)
+            self.online = QNetwork(num_actions, config.history_frames,
+                                   bf16=use_bf16(config.precision, device)).to(device)
         self.target = copy.deepcopy(self.online).requires_grad_(False)
         self.optimizer = DeepMindRMSprop(
             self.online.parameters(), lr=config.learning_rate,
             gradient_momentum=config.rmsprop_gradient_momentum,
             squared_gradient_momentum=config.rmsprop_squared_gradient_momentum,
-            min_squared_gradient=config.rmsprop_min_squared_gradient)
+            min_squared_gradient=config.rmsprop_min_squared_gradient, centered=config.rmsprop_centered)
         self.rng = np.random.default_rng([config.seed, 1])
 
     # ----------------------------------------------------------------- acting
@@ -98,5 +99,5 @@ class Agent:
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.online.load_state_dict(state["online"])
         self.target.load_state_dict(state["target"])
-        self.optimizer.load_state_dict(state["optimizer"])
+        self.optimizer.load_state_dict(copy.deepcopy(state["optimizer"]))  # never share tensors
         self.rng.bit_generator.state = state["rng"]

@@ -34,6 +34,9 @@ def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
     tmp = Path(tmp_name)
     try:
         write(tmp)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
         os.replace(tmp, path)
@@ -49,7 +52,7 @@ def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
 
 def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
     """Atomically save a checkpoint dict (tensors and plain Python values)."""
-    atomic_write(path, lambda tmp: torch.save({"format": CHECKPOINT_FORMAT, **state}, tmp))
+    atomic_write(path, lambda tmp: torch.save({**state, "format": CHECKPOINT_FORMAT}, tmp))
 
 
 def load_checkpoint(path: Path) -> dict[str, Any]:

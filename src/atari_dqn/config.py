@@ -57,6 +57,7 @@ class Config:
     rmsprop_gradient_momentum: float = _f(0.95, "RMSProp decay of the mean gradient (centered RMSProp)", min=0.0, max=1.0)
     rmsprop_squared_gradient_momentum: float = _f(0.95, "RMSProp decay of the mean squared gradient", min=0.0, max=1.0)
     rmsprop_min_squared_gradient: float = _f(0.01, "added to the variance estimate under the square root", min=0.0, max=1.0)
+    rmsprop_centered: bool = _f(True, "subtract the squared mean gradient (DeepMind's RMSProp) or not (plain RMSProp)")
 
     # Exploration.
     epsilon_schedule: str = _f("linear", "shape of the epsilon decay", choices=("linear", "exponential"))
@@ -109,6 +110,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "batch_size": 64,
         "rmsprop_squared_gradient_momentum": 0.99,
         "rmsprop_min_squared_gradient": 1e-8,
+        "rmsprop_centered": False,
         "epsilon_schedule": "exponential",
         "eval_episodes": 10,
         "eval_epsilon": 0.01,

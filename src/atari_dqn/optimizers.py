@@ -5,7 +5,9 @@
     w  <- w - lr * grad / sqrt(g2 - g^2 + c) (min squared gradient c = 0.01)
 
 `torch.optim.RMSprop(centered=True)` adds its epsilon outside the square root instead, which
-with c = 0.01 gives steps up to 10x larger, so it is not the paper's optimizer.
+with c = 0.01 gives steps up to 10x larger, so it is not the paper's optimizer. The variance
+estimate g2 - g^2 is clamped at 0: with unequal momenta (or rounding) it can dip below.
+With `centered=False` the rule is w <- w - lr * grad / sqrt(g2 + c), plain RMSProp.
 """
 
 from __future__ import annotations
@@ -20,14 +22,17 @@ class DeepMindRMSprop(torch.optim.Optimizer):
 
     def __init__(self, params: Iterable[torch.nn.Parameter], lr: float = 0.00025,
                  gradient_momentum: float = 0.95, squared_gradient_momentum: float = 0.95,
-                 min_squared_gradient: float = 0.01) -> None:
+                 min_squared_gradient: float = 0.01, centered: bool = True) -> None:
         defaults = dict(lr=lr, gradient_momentum=gradient_momentum,
                         squared_gradient_momentum=squared_gradient_momentum,
-                        min_squared_gradient=min_squared_gradient)
+                        min_squared_gradient=min_squared_gradient, centered=centered)
         super().__init__(params, defaults)
 
     @torch.no_grad()
     def step(self, closure=None):  # type: ignore[override]
+        """One update of every parameter that has a gradient (no closure support)."""
+        if closure is not None:
+            raise ValueError("DeepMindRMSprop does not take a closure")
         for group in self.param_groups:
             params = [p for p in group["params"] if p.grad is not None]
             if not params:
@@ -42,8 +47,12 @@ class DeepMindRMSprop(torch.optim.Optimizer):
             torch._foreach_lerp_(means, grads, 1.0 - group["gradient_momentum"])
             torch._foreach_mul_(squares, group["squared_gradient_momentum"])
             torch._foreach_addcmul_(squares, grads, grads, value=1.0 - group["squared_gradient_momentum"])
-            denom = torch._foreach_addcmul(squares, means, means, value=-1.0)
-            torch._foreach_add_(denom, group["min_squared_gradient"])
+            if group["centered"]:
+                denom = torch._foreach_addcmul(squares, means, means, value=-1.0)
+                torch._foreach_clamp_min_(denom, 0.0)
+                torch._foreach_add_(denom, group["min_squared_gradient"])
+            else:
+                denom = torch._foreach_add(squares, group["min_squared_gradient"])
             torch._foreach_sqrt_(denom)
             torch._foreach_addcdiv_(params, grads, denom, value=-group["lr"])
         return None

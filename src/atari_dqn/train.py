@@ -182,7 +182,7 @@ class Trainer:
                         "loss": (loss_sum / c.batch_size / count).item() if count else "",
                         "mean_q": (q_sum / count).item() if count else "",
                         "heldout_max_q": self.heldout_max_q(),
-                        "epsilon": epsilon,
+                        "epsilon": self.epsilon(),
                         "frames_per_s": (self.frames - last_log_frames) / max(now - last_log_time, 1e-9),
                     })
                     self.metrics.flush()
