@@ -341,15 +341,17 @@ def test_eval_model_whose_weights_do_not_fit(capsys, tmp_path):
 def test_eval_corrupt_checkpoint_in_run_dir(capsys, tmp_path):
     run_dir = tmp_path / "run"
     run_dir.mkdir()
-    (run_dir / "checkpoint.pt").write_bytes(b"PK not really a zip archive")
+    (run_dir / "checkpoints" / "000000000001000").mkdir(parents=True)
+    (run_dir / "checkpoints" / "000000000001000" / "state.pt").write_bytes(b"PK not really a zip archive")
     line = run_error(capsys, "eval", str(run_dir))
-    assert "checkpoint.pt" in line
+    assert "state.pt" in line and "could be loaded" in line
 
 
 def test_eval_foreign_checkpoint_in_run_dir(capsys, tmp_path):
     run_dir = tmp_path / "run"
     run_dir.mkdir()
-    torch.save({"weights": torch.zeros(2)}, run_dir / "checkpoint.pt")
+    (run_dir / "checkpoints" / "000000000001000").mkdir(parents=True)
+    torch.save({"weights": torch.zeros(2)}, run_dir / "checkpoints" / "000000000001000" / "state.pt")
     line = run_error(capsys, "eval", str(run_dir))
     assert "not an atari-dqn checkpoint" in line
 

@@ -114,6 +114,7 @@ UNITLESS_INTS = {
     "eval_episodes",  # episodes
     "periodic_eval_episodes",  # episodes
     "heldout_states",  # states
+    "keep_checkpoints",  # checkpoints
 }
 
 

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from atari_dqn.checkpoint import complete_checkpoints
 from atari_dqn.config import make_config
 from atari_dqn.evaluate import evaluate
 from atari_dqn.toy import CatchVectorEnv
@@ -78,7 +79,7 @@ def test_run_directory_holds_config_metrics_checkpoint_and_model(tmp_path, cpu):
     # Past the 200-step random warm-up, epsilon follows the linear schedule in frames (2,000 at step 500).
     assert float(train[0]["epsilon"]) == pytest.approx(1.0 - 0.95 * (500 * 4) / config.epsilon_decay_frames)
     assert any((tmp_path / "tensorboard").iterdir())
-    assert (tmp_path / "checkpoint.pt").stat().st_size > 0
+    assert [p.name for p in complete_checkpoints(tmp_path)] == ["000000000002000", "000000000004000", "000000000006000"]
     assert (tmp_path / "model.safetensors").stat().st_size > 0
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["steps"] >= 1_500 and summary["protocol"]["name"] == "nature"
@@ -99,7 +100,7 @@ def test_real_rom_smoke_train_checkpoint_and_eval(tmp_path):
     assert "frames 8,000/8,000" in train.stderr  # plain progress lines when not on a terminal
     train_rows = rows(run / "train.csv")
     assert int(train_rows[-1]["updates"]) == (2000 - 1000) // 4
-    assert (run / "model.safetensors").exists() and (run / "checkpoint.pt").exists()
+    assert (run / "model.safetensors").exists() and complete_checkpoints(run)
 
     evaluation = _cli("eval", str(run), "--episodes", "2", "--epsilon", "0.5", timeout=600)
     assert evaluation.returncode == 0, evaluation.stderr
@@ -124,4 +125,4 @@ def test_sigint_stops_cleanly_with_a_checkpoint(tmp_path):
     out, err = proc.communicate(timeout=120)
     assert proc.returncode == 0, err
     assert "stopped by SIGINT" in out and "Traceback" not in err
-    assert (run / "checkpoint.pt").exists() and (run / "model.safetensors").exists()
+    assert complete_checkpoints(run) and (run / "model.safetensors").exists()

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
@@ -70,7 +71,12 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
 
 def save_model(path: Path, network: torch.nn.Module, config: Config, num_actions: int) -> None:
     """Atomically write the online network's weights as safetensors, with the config it needs."""
-    tensors = {k: v.detach().cpu().contiguous() for k, v in network.state_dict().items()}
+    save_weights(path, network.state_dict(), config, num_actions)
+
+
+def save_weights(path: Path, weights: dict[str, torch.Tensor], config: Config, num_actions: int) -> None:
+    """Atomically write Q-network weights as safetensors, with the config and action count."""
+    tensors = {k: v.detach().cpu().contiguous() for k, v in weights.items()}
     metadata = {"format": MODEL_FORMAT, "config": json.dumps(config.to_dict()), "num_actions": str(num_actions)}
     atomic_write(path, lambda tmp: save_file(tensors, str(tmp), metadata=metadata))
 
@@ -93,3 +99,86 @@ def load_model(path: Path) -> tuple[dict[str, torch.Tensor], Config, int]:
     except (KeyError, ValueError) as e:
         raise UserError(f"{path} has damaged metadata ({e})") from None
     return tensors, config, num_actions
+
+
+# --------------------------------------------------------------------------- run checkpoints
+CHECKPOINTS_DIR = "checkpoints"
+STATE_FILE = "state.pt"
+REPLAY_FILE = "replay.npz"
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _fsync_file(path: Path) -> None:
+    with open(path, "rb") as f:
+        os.fsync(f.fileno())
+
+
+def complete_checkpoints(run_dir: Path) -> list[Path]:
+    """The run's complete checkpoint directories, oldest first (named by their frame count)."""
+    root = Path(run_dir) / CHECKPOINTS_DIR
+    if not root.is_dir():
+        return []
+    return sorted(p for p in root.iterdir() if p.is_dir() and p.name.isdigit())
+
+
+def save_run_checkpoint(run_dir: Path, frames: int, state: dict[str, Any],
+                        write_replay: Callable[[Path], None] | None, keep: int) -> Path:
+    """Write `checkpoints/<frames>/` (state.pt, and replay.npz if `write_replay`) atomically.
+
+    Everything goes into a hidden temporary directory that is fsynced and then renamed into
+    place, so a kill at any moment leaves only complete checkpoints. Older checkpoints beyond
+    the newest `keep` are deleted only after the new one is in place; a failure (a full disk)
+    removes the partial directory and leaves every earlier checkpoint as it was.
+    """
+    root = Path(run_dir) / CHECKPOINTS_DIR
+    root.mkdir(parents=True, exist_ok=True)
+    for stale in root.glob(".tmp-*"):  # left by a process that was killed while saving
+        shutil.rmtree(stale, ignore_errors=True)
+    tmp = Path(tempfile.mkdtemp(prefix=".tmp-", dir=root))
+    final = root / f"{frames:015d}"
+    try:
+        torch.save({**state, "format": CHECKPOINT_FORMAT}, tmp / STATE_FILE)
+        _fsync_file(tmp / STATE_FILE)
+        if write_replay is not None:
+            write_replay(tmp / REPLAY_FILE)
+            _fsync_file(tmp / REPLAY_FILE)
+        _fsync_dir(tmp)
+        if final.exists():  # saved twice at the same frame count (a stop right after a checkpoint)
+            shutil.rmtree(final)
+        os.replace(tmp, final)
+        _fsync_dir(root)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    for old in complete_checkpoints(run_dir)[:-max(1, keep)]:
+        shutil.rmtree(old, ignore_errors=True)
+    return final
+
+
+def load_run_checkpoint(run_dir: Path, warn: Callable[[str], None] = print) -> tuple[dict[str, Any], Path | None, Path]:
+    """The newest checkpoint of `run_dir` that loads: (state, replay file or None, its directory).
+
+    A damaged newest checkpoint is reported through `warn` and the one before it is tried.
+    """
+    candidates = complete_checkpoints(run_dir)
+    if not candidates:
+        raise UserError(f"{run_dir} holds no checkpoint to resume from")
+    skipped: list[str] = []
+    for directory in reversed(candidates):
+        try:
+            state = load_checkpoint(directory / STATE_FILE)
+        except UserError as e:
+            skipped.append(f"{directory.name}: {e}")
+            continue
+        for reason in skipped:
+            warn(f"skipped a damaged checkpoint, {reason}")
+        replay = directory / REPLAY_FILE
+        return state, (replay if replay.exists() else None), directory
+    raise UserError(f"no checkpoint in {Path(run_dir) / CHECKPOINTS_DIR} could be loaded (newest {skipped[0]})")

@@ -71,11 +71,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="atari-dqn", description="Nature DQN and its successors on Atari 2600 games.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
-    p = sub.add_parser("train", help="train an agent")
-    p.add_argument("--game", default="DemonAttack", help="any ALE game, e.g. DemonAttack, pong, ALE/Breakout-v5")
-    p.add_argument("--preset", default="nature", help="nature (Extended Data Table 1) or report (the DemonAttack report)")
+    p = sub.add_parser("train", help="train an agent, or resume a run")
+    p.add_argument("--game", help="any ALE game, e.g. DemonAttack, pong, ALE/Breakout-v5 (default DemonAttack)")
+    p.add_argument("--preset", help="nature (Extended Data Table 1, the default) or report (the DemonAttack report)")
     p.add_argument("--frames", type=_positive_count, help="training length in frames, e.g. 50M (default: the preset's)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int)
+    p.add_argument("--resume", type=Path, metavar="RUN_DIR",
+                   help="continue this run from its newest checkpoint (--frames may extend it)")
     p.add_argument("--envs", type=_positive_count, help="K environments stepped together (default: the preset's)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
     p.add_argument("--run-dir", type=Path, help="where the run is written (default: runs/GAME-PRESET-seedN)")
@@ -94,6 +96,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     sub.add_parser("games", help="list the games")
 
+    p = sub.add_parser("export", help="write a run's weights and config as one safetensors file")
+    p.add_argument("run", type=Path, help="a run directory")
+    p.add_argument("out", type=Path, help="the file to write, e.g. model.safetensors")
+
     p = sub.add_parser("bench", help="measure speed and memory on this machine")
     p.add_argument("--game", default="DemonAttack")
     p.add_argument("--envs", type=_positive_count, help="K environments (default: the nature preset's)")
@@ -108,61 +114,104 @@ def cmd_train(args: argparse.Namespace) -> int:
     from atari_dqn.games import display_name, normalize_game
     from atari_dqn.train import Trainer
 
+    if args.resume is not None:
+        return _resume(args)
     overrides = parse_overrides(args.overrides)
-    overrides["game"] = normalize_game(args.game)
-    overrides["seed"] = args.seed
+    overrides["game"] = normalize_game(args.game or "DemonAttack")
+    overrides["seed"] = 0 if args.seed is None else args.seed
     if args.frames is not None:
         overrides["total_frames"] = args.frames
     if args.envs is not None:
         overrides["num_envs"] = args.envs
-    config = make_config(args.preset, overrides)
+    config = make_config(args.preset or "nature", overrides)
     device = _device(args.device)
     run_dir = args.run_dir or Path("runs") / f"{display_name(config.game)}-{config.preset}-seed{config.seed}"
     if run_dir.exists() and not run_dir.is_dir():
         raise UserError(f"--run-dir {run_dir} is a file, not a directory")
-    if run_dir.exists() and any(run_dir.iterdir()) and not args.force:
-        raise UserError(f"run directory {run_dir} already exists; pass --force to overwrite it "
-                        f"or --run-dir to choose another")
+    if run_dir.exists() and any(run_dir.iterdir()):
+        if not args.force:
+            raise UserError(f"run directory {run_dir} already exists; continue it with --resume {run_dir}, "
+                            f"or pass --force to start it again from scratch")
+        _clear_run_dir(run_dir)
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise UserError(f"cannot create run directory {run_dir}: {e.strerror}") from None
     print(f"training {display_name(config.game)} ({config.preset} preset, {config.protocol} protocol) for "
           f"{config.total_frames:,} frames on {device}, {config.num_envs} envs; run directory {run_dir}", flush=True)
-    result = Trainer(config, run_dir, device, progress=not args.no_progress).run()
-    print(f"done: {result.frames:,} frames, {result.updates:,} updates, {result.episodes:,} episodes; "
-          f"model in {run_dir / 'model.safetensors'}", flush=True)
+    return _train(Trainer(config, run_dir, device, progress=not args.no_progress), run_dir)
+
+
+def _resume(args: argparse.Namespace) -> int:
+    from atari_dqn.train import Trainer
+
+    given = [flag for flag, value in (("--game", args.game), ("--preset", args.preset), ("--seed", args.seed),
+                                      ("--envs", args.envs), ("--run-dir", args.run_dir), ("--set", args.overrides),
+                                      ("--force", args.force)) if value]
+    if given:
+        raise UserError(f"--resume continues a run with its own settings; drop {', '.join(given)} "
+                        f"(only --frames, --device and --no-progress may be given)")
+    run_dir: Path = args.resume
+    if not run_dir.is_dir():
+        raise UserError(f"--resume {run_dir}: no such run directory")
+    device = _device(args.device)
+    trainer = Trainer.resume(run_dir, device, total_frames=args.frames, progress=not args.no_progress)
+    return _train(trainer, run_dir)
+
+
+def _train(trainer, run_dir: Path) -> int:
+    result = trainer.run()
+    if not result.stopped_early:
+        print(f"done: {result.frames:,} frames, {result.updates:,} updates, {result.episodes:,} episodes; "
+              f"model in {run_dir / 'model.safetensors'}", flush=True)
     return 0
+
+
+def _clear_run_dir(run_dir: Path) -> None:
+    """--force: remove what an earlier run left (only the files a run writes)."""
+    import shutil
+
+    from atari_dqn.checkpoint import CHECKPOINTS_DIR
+
+    for name in ("config.json", "episodes.csv", "train.csv", "evals.csv", "summary.json", "eval.json",
+                 "model.safetensors"):
+        (run_dir / name).unlink(missing_ok=True)
+    for name in (CHECKPOINTS_DIR, "tensorboard"):
+        shutil.rmtree(run_dir / name, ignore_errors=True)
+
+
+def _load_weights(path: Path):
+    """(tensors, config, num_actions) from a model file, or from a run directory's model or checkpoint."""
+    from atari_dqn.checkpoint import complete_checkpoints, load_model, load_run_checkpoint
+    from atari_dqn.config import config_from_dict
+    from atari_dqn.train import MODEL_NAME
+
+    if path.is_dir():
+        if (path / MODEL_NAME).exists():
+            return load_model(path / MODEL_NAME)
+        if complete_checkpoints(path):
+            state, _, directory = load_run_checkpoint(path, warn=lambda m: print(m, file=sys.stderr))
+            try:
+                return state["agent"]["online"], config_from_dict(state["config"]), int(state["num_actions"])
+            except (KeyError, TypeError, ValueError):
+                raise UserError(f"{directory} is not an atari-dqn training checkpoint") from None
+        raise UserError(f"{path} holds neither {MODEL_NAME} nor a checkpoint")
+    if path.exists():
+        return load_model(path)
+    raise UserError(f"no run directory or model file at {path}")
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
     import torch
 
-    from atari_dqn.checkpoint import load_checkpoint, load_model
-    from atari_dqn.config import config_from_dict
     from atari_dqn.evaluate import evaluate
     from atari_dqn.games import display_name
     from atari_dqn.networks import QNetwork, use_bf16
     from atari_dqn.scores import comparison_lines
-    from atari_dqn.train import CHECKPOINT_NAME, MODEL_NAME
 
     path: Path = args.run
-    if path.is_dir():
-        if (path / MODEL_NAME).exists():
-            tensors, config, num_actions = load_model(path / MODEL_NAME)
-        elif (path / CHECKPOINT_NAME).exists():
-            state = load_checkpoint(path / CHECKPOINT_NAME)
-            config = config_from_dict(state["config"])
-            tensors = state["agent"]["online"]
-            num_actions = int(tensors["head.linear.weight"].shape[0])
-        else:
-            raise UserError(f"{path} holds neither {MODEL_NAME} nor {CHECKPOINT_NAME}")
-        out_path = path / "eval.json"
-    elif path.exists():
-        tensors, config, num_actions = load_model(path)
-        out_path = path.with_suffix(".eval.json")
-    else:
-        raise UserError(f"no run directory or model file at {path}")
+    tensors, config, num_actions = _load_weights(path)
+    out_path = path / "eval.json" if path.is_dir() else path.with_suffix(".eval.json")
     device = _device(args.device)
     network = QNetwork(num_actions, config.history_frames, bf16=use_bf16(config.precision, device))
     try:
@@ -210,7 +259,21 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = {"train": cmd_train, "eval": cmd_eval, "games": cmd_games, "bench": cmd_bench}
+def cmd_export(args: argparse.Namespace) -> int:
+    from atari_dqn.checkpoint import save_weights
+
+    if not args.run.is_dir():
+        raise UserError(f"export: {args.run} is not a run directory")
+    tensors, config, num_actions = _load_weights(args.run)
+    try:
+        save_weights(args.out, tensors, config, num_actions)
+    except OSError as e:
+        raise UserError(f"cannot write {args.out}: {e.strerror or e}") from None
+    print(f"wrote {args.out} ({num_actions} actions, {config.game}); evaluate it with: atari-dqn eval {args.out}")
+    return 0
+
+
+COMMANDS = {"train": cmd_train, "eval": cmd_eval, "games": cmd_games, "bench": cmd_bench, "export": cmd_export}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -79,6 +79,8 @@ class Config:
     heldout_states: int = _f(500, "states of the random policy kept to track the average max-Q (Nature Fig. 2)", min=1, max=100_000)
     log_period_steps: int = _f(10_000, "a row of training metrics every this many agent steps", min=1)
     checkpoint_period_frames: int = _f(1_000_000, "save a checkpoint every this many frames", min=1)
+    checkpoint_replay: bool = _f(True, "save the replay memory with each checkpoint (when the disk has room)")
+    keep_checkpoints: int = _f(3, "checkpoints kept in the run directory (the newest ones)", min=1, max=1000)
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):

@@ -121,3 +121,27 @@ def make_env(config: Config, num_envs: int, *, evaluation: bool = False, protoco
                     max_episode_frames=proto.eval_max_episode_frames if evaluation else config.max_episode_frames,
                     noop_max_steps=config.noop_max_steps, action_repeat_frames=config.action_repeat_frames,
                     history_frames=config.history_frames)
+
+
+def restore_episodes(env: VectorEnv, seeds: np.ndarray, action_log: np.ndarray, lengths: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Bring every env back to where its current episode stood: reset it with the episode's seed
+    and replay its `lengths[k]` logged actions. Returns (observations, lives).
+
+    All envs step together, so env k is reset (masked) `lengths[k]` steps before the end and
+    steps with a placeholder action until then; what it does before its reset is discarded.
+    """
+    k = env.num_envs
+    total = int(lengths.max()) if k else 0
+    start = total - lengths
+    obs, info = env.reset(seeds)
+    for t in range(total + 1):
+        late = (start == t) & (t > 0)
+        if late.any():
+            obs, info = env.reset(seeds[late], mask=late)
+        if t == total:
+            break
+        active = start <= t
+        actions = np.where(active, action_log[np.arange(k), np.clip(t - start, 0, None)], 0).astype(np.int64)
+        obs, _, _, _, info = env.step(actions)
+    return obs, info["lives"]

@@ -9,6 +9,7 @@ Every row carries `frames`, `steps` and `updates`, so curves can be drawn agains
 from __future__ import annotations
 
 import csv
+import os
 from pathlib import Path
 from typing import Any
 
@@ -18,7 +19,9 @@ EVAL_FIELDS = ("frames", "steps", "updates", "episodes", "epsilon", "mean", "std
 
 
 class _Csv:
-    def __init__(self, path: Path, fields: tuple[str, ...]) -> None:
+    def __init__(self, path: Path, fields: tuple[str, ...], truncate_to: int | None = None) -> None:
+        if truncate_to is not None and path.exists() and path.stat().st_size > truncate_to:
+            os.truncate(path, truncate_to)  # drop rows written after the checkpoint we resume from
         new = not path.exists() or path.stat().st_size == 0
         self._file = open(path, "a", newline="")
         self._writer = csv.DictWriter(self._file, fieldnames=fields)
@@ -31,6 +34,10 @@ class _Csv:
     def flush(self) -> None:
         self._file.flush()
 
+    def offset(self) -> int:
+        self._file.flush()
+        return self._file.tell()
+
     def close(self) -> None:
         self._file.close()
 
@@ -38,15 +45,20 @@ class _Csv:
 class MetricsWriter:
     """Appends rows to the run's CSV files and mirrors them as TensorBoard scalars."""
 
-    def __init__(self, run_dir: Path, tensorboard: bool = True) -> None:
-        self._episodes = _Csv(run_dir / "episodes.csv", EPISODE_FIELDS)
-        self._train = _Csv(run_dir / "train.csv", TRAIN_FIELDS)
-        self._evals = _Csv(run_dir / "evals.csv", EVAL_FIELDS)
+    def __init__(self, run_dir: Path, tensorboard: bool = True, resume_from: dict[str, Any] | None = None) -> None:
+        """With `resume_from` (a checkpoint's `offsets()` and frame count), rows logged after that
+        checkpoint are removed first, so a resumed run appends exactly where the checkpoint was."""
+        offsets = (resume_from or {}).get("offsets", {})
+        self._files = {name: _Csv(run_dir / f"{name}.csv", fields, offsets.get(name))
+                       for name, fields in (("episodes", EPISODE_FIELDS), ("train", TRAIN_FIELDS),
+                                            ("evals", EVAL_FIELDS))}
+        self._episodes, self._train, self._evals = self._files.values()
         self._tb = None
         if tensorboard:
             from torch.utils.tensorboard import SummaryWriter
 
-            self._tb = SummaryWriter(str(run_dir / "tensorboard"))
+            purge = None if resume_from is None else int(resume_from["frames"])
+            self._tb = SummaryWriter(str(run_dir / "tensorboard"), purge_step=purge)
 
     def _scalars(self, prefix: str, row: dict[str, Any], skip: tuple[str, ...]) -> None:
         if self._tb is not None:
@@ -68,13 +80,17 @@ class MetricsWriter:
         self._scalars("eval", row, ("frames", "steps", "updates", "episodes"))
 
     def flush(self) -> None:
-        for f in (self._episodes, self._train, self._evals):
+        for f in self._files.values():
             f.flush()
         if self._tb is not None:
             self._tb.flush()
 
+    def offsets(self) -> dict[str, int]:
+        """The size of each CSV file now, for a checkpoint to record."""
+        return {name: f.offset() for name, f in self._files.items()}
+
     def close(self) -> None:
-        for f in (self._episodes, self._train, self._evals):
+        for f in self._files.values():
             f.close()
         if self._tb is not None:
             self._tb.close()

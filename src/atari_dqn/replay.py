@@ -16,10 +16,14 @@ terminal (discount 0), or meets the final state of a truncated episode (bootstra
 
 from __future__ import annotations
 
+import zipfile
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+_SLOT_ARRAYS = ("actions", "rewards", "terminal", "valid", "final")
 
 
 @dataclass
@@ -190,3 +194,42 @@ class ReplayMemory:
                 raise ValueError(f"replay {name}: shape {source.shape} does not match {target.shape}")
             target[...] = source
         self.rng.bit_generator.state = state["rng"]
+
+    # ----------------------------------------------------------------- files
+    def save(self, path: Path) -> None:
+        """Write the filled part of the memory to a deflate-compressed .npz (no pickle inside).
+
+        Frames compress about 30x at level 1, at about 0.5 GB/s here; the sampling RNG is not in
+        the file (the caller keeps `rng.bit_generator.state` with the rest of the run's state).
+        """
+        filled = int(min(self.written.max(), self.slots_per_stream))
+        with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1, allowZip64=True) as zf:
+            def put(name: str, array: np.ndarray) -> None:
+                with zf.open(f"{name}.npy", "w", force_zip64=True) as f:
+                    np.lib.format.write_array(f, np.ascontiguousarray(array), allow_pickle=False)
+
+            put("layout", np.array([self.num_streams, self.slots_per_stream, self.history, *self.frames.shape[2:]]))
+            put("written", self.written)
+            for k in range(self.num_streams):
+                put(f"frames_{k}", self.frames[k, :filled])
+            for name in _SLOT_ARRAYS:
+                put(name, getattr(self, name)[:, :filled])
+
+    def load(self, path: Path) -> None:
+        """Fill this memory from a file written by `save`; a damaged or foreign file raises ValueError."""
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                layout = [self.num_streams, self.slots_per_stream, self.history, *self.frames.shape[2:]]
+                if data["layout"].tolist() != layout:
+                    raise ValueError(f"replay layout {data['layout'].tolist()} does not match {layout}")
+                written = data["written"]
+                if written.shape != self.written.shape:
+                    raise ValueError("replay stream count does not match")
+                filled = int(min(written.max(), self.slots_per_stream))
+                for k in range(self.num_streams):
+                    self.frames[k, :filled] = data[f"frames_{k}"]
+                for name in _SLOT_ARRAYS:
+                    getattr(self, name)[:, :filled] = data[name]
+                self.written[:] = written
+        except (OSError, KeyError, zipfile.BadZipFile, EOFError) as e:
+            raise ValueError(f"unreadable replay file ({type(e).__name__}: {e})") from None

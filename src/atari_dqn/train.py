@@ -9,6 +9,7 @@ updates are due so that there is one update per
 from __future__ import annotations
 
 import json
+import shutil
 import signal
 import time
 from collections import deque
@@ -21,15 +22,15 @@ import torch
 
 from atari_dqn import checkpoint
 from atari_dqn.agent import Agent
-from atari_dqn.config import Config, save_config
-from atari_dqn.envs import PROTOCOLS, VectorEnv, episode_seeds, make_env
+from atari_dqn.config import Config, config_from_dict, save_config
+from atari_dqn.envs import PROTOCOLS, VectorEnv, episode_seeds, make_env, restore_episodes
+from atari_dqn.errors import UserError
 from atari_dqn.evaluate import evaluate
 from atari_dqn.metrics import MetricsWriter
 from atari_dqn.progress import Progress
 from atari_dqn.replay import ReplayMemory
 from atari_dqn.schedules import epsilon_at
 
-CHECKPOINT_NAME = "checkpoint.pt"
 MODEL_NAME = "model.safetensors"
 
 
@@ -40,6 +41,8 @@ class Counters:
     steps: int = 0  # agent steps (transitions), summed over envs
     updates: int = 0  # gradient updates
     episodes: int = 0  # finished training episodes
+    learn_start_steps: int = 0  # learning (re)starts at this agent step: the replay start, or a refill
+    learn_start_updates: int = 0  # updates done when it (re)started
 
 
 @dataclass
@@ -76,10 +79,11 @@ class StopFlag:
 
 
 class Trainer:
-    """One training run in `run_dir`."""
+    """One training run in `run_dir`; `Trainer.resume(run_dir)` continues one from its checkpoint."""
 
     def __init__(self, config: Config, run_dir: Path, device: torch.device, *,
-                 env: VectorEnv | None = None, progress: bool = True, tensorboard: bool = True) -> None:
+                 env: VectorEnv | None = None, progress: bool = True, tensorboard: bool = True,
+                 resume_state: dict[str, Any] | None = None, replay_file: Path | None = None) -> None:
         self.config = config
         self.run_dir = Path(run_dir)
         self.device = device
@@ -89,14 +93,40 @@ class Trainer:
         self.agent = Agent(self.env.num_actions, config, device)
         self.replay = ReplayMemory(config.replay_capacity_steps, self.num_envs,
                                    history=config.history_frames, gamma=config.gamma, seed=config.seed)
-        self.counters = Counters()
+        self.counters = Counters(learn_start_steps=config.replay_start_steps)
         self.heldout: np.ndarray | None = None
         self.recent_scores: deque[float] = deque(maxlen=100)
         self.recent_mean: float | None = None
+        self.loss_sum = torch.zeros((), device=device)  # since the last train.csv row
+        self.q_sum = torch.zeros((), device=device)
+        self.logged_updates = 0
         self.show_progress = progress
+        self.replay_warning_given = False
         self.run_dir.mkdir(parents=True, exist_ok=True)
         save_config(config, self.run_dir / "config.json")
-        self.metrics = MetricsWriter(self.run_dir, tensorboard=tensorboard)
+        self.metrics = MetricsWriter(self.run_dir, tensorboard=tensorboard,
+                                     resume_from=None if resume_state is None else resume_state["metrics"])
+        if resume_state is None:
+            self._start_episodes()
+        else:
+            self._load_state(resume_state, replay_file)
+
+    @classmethod
+    def resume(cls, run_dir: Path, device: torch.device, *, total_frames: int | None = None,
+               progress: bool = True, tensorboard: bool = True, env: VectorEnv | None = None) -> "Trainer":
+        """Continue the run in `run_dir` from its newest loadable checkpoint."""
+        state, replay_file, directory = checkpoint.load_run_checkpoint(run_dir)
+        try:
+            config = config_from_dict(state["config"])
+        except (KeyError, TypeError):
+            raise UserError(f"{directory} does not hold an atari-dqn training checkpoint") from None
+        if total_frames is not None:
+            config = config.replace(total_frames=total_frames)
+        print(f"resuming {run_dir} from {state['counters']['steps'] * config.action_repeat_frames:,} frames "
+              f"({directory.name}){'' if replay_file else '; no replay memory saved, refilling it first'}",
+              flush=True)
+        return cls(config, run_dir, device, env=env, progress=progress, tensorboard=tensorboard,
+                   resume_state=state, replay_file=replay_file)
 
     @property
     def frames(self) -> int:
@@ -127,13 +157,8 @@ class Trainer:
         total_steps = -(-c.total_frames // c.action_repeat_frames)
         stop_steps = total_steps if until_steps is None else min(until_steps, total_steps)
         all_envs = np.arange(self.num_envs)
-        if not hasattr(self, "obs"):
-            self._start_episodes()
         obs, lives, score, length, action_log = self.obs, self.lives, self.score, self.length, self.action_log
         progress = Progress(c.total_frames, self.frames) if self.show_progress else None
-        loss_sum = torch.zeros((), device=self.device)
-        q_sum = torch.zeros((), device=self.device)
-        logged_updates = n.updates
         next_log = (n.steps // c.log_period_steps + 1) * c.log_period_steps
         next_eval = self._next_multiple(c.eval_period_frames)
         next_checkpoint = self._next_multiple(c.checkpoint_period_frames)
@@ -162,39 +187,41 @@ class Trainer:
                     obs, lives = self._next_episodes(ended, score, length)
 
                 # Learning: as many updates as are due at the paper's replay ratio.
-                if n.steps >= c.replay_start_steps:
+                if n.steps >= n.learn_start_steps:
                     if self.heldout is None:
                         self.heldout = replay.sample(c.heldout_states).states
-                    due = (n.steps - c.replay_start_steps) // c.update_period_steps
+                    due = n.learn_start_updates + (n.steps - n.learn_start_steps) // c.update_period_steps
                     while n.updates < due:
                         loss, mean_q = agent.learn(replay.sample(c.batch_size))
-                        loss_sum += loss
-                        q_sum += mean_q
+                        self.loss_sum += loss
+                        self.q_sum += mean_q
                         n.updates += 1
                         if n.updates % c.target_update_period_updates == 0:
                             agent.sync_target()
 
                 if n.steps >= next_log:
                     now = time.monotonic()
-                    count = n.updates - logged_updates
+                    count = n.updates - self.logged_updates
+                    self._check_finite()
                     self.metrics.train({
                         "frames": self.frames, "steps": n.steps, "updates": n.updates,
-                        "loss": (loss_sum / c.batch_size / count).item() if count else "",
-                        "mean_q": (q_sum / count).item() if count else "",
+                        "loss": (self.loss_sum / c.batch_size / count).item() if count else "",
+                        "mean_q": (self.q_sum / count).item() if count else "",
                         "heldout_max_q": self.heldout_max_q(),
                         "epsilon": self.epsilon(),
                         "frames_per_s": (self.frames - last_log_frames) / max(now - last_log_time, 1e-9),
                     })
                     self.metrics.flush()
-                    loss_sum.zero_()
-                    q_sum.zero_()
-                    logged_updates = n.updates
+                    self.loss_sum.zero_()
+                    self.q_sum.zero_()
+                    self.logged_updates = n.updates
                     last_log_time, last_log_frames = now, self.frames
                     next_log += c.log_period_steps
                 if next_eval and self.frames >= next_eval:
                     self.periodic_eval()
                     next_eval += c.eval_period_frames
                 if self.frames >= next_checkpoint:
+                    self.obs, self.lives = obs, lives
                     self.save_checkpoint()
                     next_checkpoint += c.checkpoint_period_frames
                 if progress is not None:
@@ -208,8 +235,8 @@ class Trainer:
             if stopped or n.steps >= total_steps:
                 self.finish()
             if stopped:
-                print(f"stopped by {stop.signal_name} at {self.frames:,} frames; checkpoint saved in {self.run_dir}",
-                      flush=True)
+                print(f"stopped by {stop.signal_name} at {self.frames:,} frames; checkpoint saved. "
+                      f"Resume with: atari-dqn train --resume {self.run_dir}", flush=True)
         return TrainResult(self.frames, n.steps, n.updates, n.episodes, stopped, self.run_dir)
 
     def _next_episodes(self, ended: np.ndarray, score: np.ndarray, length: np.ndarray
@@ -260,14 +287,105 @@ class Trainer:
                                  "min": min(result.scores), "max": max(result.scores)})
         self.metrics.flush()
 
-    def save_checkpoint(self) -> None:
-        state = {
+    def _check_finite(self) -> None:
+        """Stop on a NaN or infinite loss before it reaches a checkpoint (one sync per call)."""
+        if not bool(torch.isfinite(self.loss_sum)):
+            last = checkpoint.complete_checkpoints(self.run_dir)
+            where = f"the last good checkpoint is {last[-1]}" if last else "no checkpoint was saved"
+            raise UserError(f"the loss became NaN or infinite between updates {self.logged_updates:,} and "
+                            f"{self.counters.updates:,}; training stopped, {where}")
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything the loop needs to continue exactly, except the replay frames (saved beside it)."""
+        t = torch.from_numpy
+        return {
             "config": self.config.to_dict(),
-            "counters": self.counters.__dict__.copy(),
+            "num_actions": self.env.num_actions,
+            "counters": dict(self.counters.__dict__),
             "agent": self.agent.state_dict(),
-            "heldout": None if self.heldout is None else torch.from_numpy(self.heldout),
+            "replay_rng": self.replay.rng.bit_generator.state,
+            "torch_rng": torch.get_rng_state(),
+            "heldout": None if self.heldout is None else t(self.heldout.copy()),
+            "episodes": {
+                "obs": t(self.obs.copy()), "lives": t(np.asarray(self.lives).copy()), "score": t(self.score.copy()),
+                "length": t(self.length.copy()), "index": t(self.episode_index.copy()),
+                "actions": t(self.action_log[:, :max(1, int(self.length.max()))].copy()),
+            },
+            "recent_scores": list(self.recent_scores),
+            "accumulators": {"loss_sum": self.loss_sum.cpu(), "q_sum": self.q_sum.cpu(),
+                             "logged_updates": self.logged_updates},
+            "metrics": {"offsets": self.metrics.offsets(), "frames": self.frames},
         }
-        checkpoint.save_checkpoint(self.run_dir / CHECKPOINT_NAME, state)
+
+    def _load_state(self, state: dict[str, Any], replay_file: Path | None) -> None:
+        try:
+            if int(state["num_actions"]) != self.env.num_actions:
+                raise UserError(f"the checkpoint has {state['num_actions']} actions, the game "
+                                f"{self.config.game} has {self.env.num_actions}")
+            self.counters = Counters(**state["counters"])
+            self.agent.load_state_dict(state["agent"])
+            self.replay.rng.bit_generator.state = state["replay_rng"]
+            torch.set_rng_state(state["torch_rng"])
+            self.heldout = None if state["heldout"] is None else state["heldout"].numpy()
+            episodes = state["episodes"]
+            self.score = episodes["score"].numpy().copy()
+            self.length = episodes["length"].numpy().copy()
+            self.episode_index = episodes["index"].numpy().copy()
+            actions = episodes["actions"].numpy()
+            self.recent_scores.extend(state["recent_scores"])
+            self.recent_mean = float(np.mean(self.recent_scores)) if self.recent_scores else None
+            acc = state["accumulators"]
+            self.loss_sum = acc["loss_sum"].to(self.device)
+            self.q_sum = acc["q_sum"].to(self.device)
+            self.logged_updates = int(acc["logged_updates"])
+        except (KeyError, TypeError, ValueError, RuntimeError, AttributeError) as e:
+            raise UserError(f"the checkpoint does not fit this run ({type(e).__name__}: {e})") from None
+        steps_cap = self.config.max_episode_frames // self.config.action_repeat_frames + 2
+        self.action_log = np.zeros((self.num_envs, max(steps_cap, actions.shape[1])), dtype=np.uint8)
+        self.action_log[:, :actions.shape[1]] = actions
+
+        # The envs: replay each current episode from its seed; it must end where the checkpoint was.
+        seeds = episode_seeds(self.config.seed, np.arange(self.num_envs), self.episode_index)
+        self.obs, self.lives = restore_episodes(self.env, seeds, self.action_log, self.length)
+        if not np.array_equal(self.obs, episodes["obs"].numpy()):
+            raise UserError("the environments could not be brought back to the checkpoint's state "
+                            "(a different ale-py or ROM?); resume is not possible")
+
+        if replay_file is not None:
+            try:
+                self.replay.load(replay_file)
+            except ValueError as e:
+                raise UserError(f"{replay_file}: {e}") from None
+        else:  # no saved memory: refill it with the current policy before learning goes on
+            self.replay.add_first(np.arange(self.num_envs), self.obs)
+            self.counters.learn_start_steps = self.counters.steps + self.config.replay_start_steps
+            self.counters.learn_start_updates = self.counters.updates
+
+    def save_checkpoint(self) -> Path:
+        """Write a checkpoint directory (state + replay memory when the disk has room)."""
+        self._check_finite()
+        c = self.config
+        write_replay = self.replay.save if c.checkpoint_replay and self._room_for_replay() else None
+        try:
+            return checkpoint.save_run_checkpoint(self.run_dir, self.frames, self.state_dict(), write_replay,
+                                                  keep=c.keep_checkpoints)
+        except OSError as e:
+            last = checkpoint.complete_checkpoints(self.run_dir)
+            kept = f"the previous checkpoint {last[-1]} is intact" if last else "no earlier checkpoint exists"
+            raise UserError(f"cannot write a checkpoint in {self.run_dir}: {e.strerror or e}; {kept}") from None
+
+    def _room_for_replay(self) -> bool:
+        """Whether the disk could hold the replay memory even uncompressed (plus 1 GB)."""
+        filled = int(min(self.replay.written.max(), self.replay.slots_per_stream))
+        need = filled * self.num_envs * self.replay.frames[0, 0].nbytes + 2**30
+        free = shutil.disk_usage(self.run_dir).free
+        if free >= need:
+            return True
+        if not self.replay_warning_given:
+            print(f"warning: {free / 2**30:.1f} GB free in {self.run_dir}, the replay memory may need "
+                  f"{need / 2**30:.1f} GB: checkpoints are saved without it (a resume will refill it)", flush=True)
+            self.replay_warning_given = True
+        return False
 
     def save_model(self) -> None:
         checkpoint.save_model(self.run_dir / MODEL_NAME, self.agent.online, self.config, self.env.num_actions)
