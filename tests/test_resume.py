@@ -263,3 +263,33 @@ def test_a_foreign_file_as_checkpoint_is_refused_without_running_it(tmp_path, cp
     with pytest.raises(UserError):
         Trainer.resume(tmp_path / "run", cpu, progress=False, tensorboard=False)
     assert not marker.exists()
+
+
+@pytest.mark.parametrize("setup, message", [
+    ("missing", "is not a run directory"),
+    ("empty", "holds neither model.safetensors nor a checkpoint"),
+    ("garbage-model", "not a readable safetensors model"),
+])
+def test_bad_export_requests_end_in_one_line(tmp_path, capsys, setup, message):
+    from atari_dqn.cli import main
+
+    run = tmp_path / "run"
+    if setup != "missing":
+        run.mkdir()
+    if setup == "garbage-model":
+        (run / "model.safetensors").write_bytes(b"\x00" * 64)
+    assert main(["export", str(run), str(tmp_path / "out.safetensors")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0]
+    assert not (tmp_path / "out.safetensors").exists()
+
+
+def test_export_to_an_unwritable_place_ends_in_one_line(tmp_path, cpu, capsys):
+    from atari_dqn.cli import main
+
+    t = Trainer(small_config(), tmp_path / "run", cpu, progress=False, tensorboard=False)
+    t.run(until_steps=300)
+    t.save_checkpoint()
+    assert main(["export", str(tmp_path / "run"), str(tmp_path / "no" / "such" / "dir" / "m.safetensors")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "cannot write" in err[0]

@@ -86,7 +86,12 @@ def run_bench(game: str, *, device: torch.device, num_envs: int | None = None, s
     # One gradient update of a fixed minibatch, and one batched action choice for K envs.
     agent = Agent(num_actions, config, device)
     batch = replay.sample(BENCH_BATCH)
+    report["precision"] = "bf16" if agent.online.bf16 else "fp32"
     report["updates_per_s"] = _rate(lambda: (agent.learn(batch), 1)[1], seconds)
+    if agent.online.bf16:  # the same update in float32, for the speed-up ratio within this run
+        fp32 = Agent(num_actions, config.replace(precision="fp32"), device)
+        report["updates_per_s_fp32"] = _rate(lambda: (fp32.learn(batch), 1)[1], seconds)
+        del fp32
     observations = batch.states[:1].repeat(k, axis=0)
     report["act_us"] = 1e6 / _rate(lambda: (agent.act(observations, 0.0), 1)[1], seconds / 2)
 

@@ -205,12 +205,13 @@ def cmd_eval(args: argparse.Namespace) -> int:
     import torch
 
     from atari_dqn.evaluate import evaluate
-    from atari_dqn.games import display_name
+    from atari_dqn.games import display_name, normalize_game
     from atari_dqn.networks import QNetwork, use_bf16
     from atari_dqn.scores import comparison_lines
 
     path: Path = args.run
     tensors, config, num_actions = _load_weights(path)
+    normalize_game(config.game)  # a model of a game this ale-py does not ship: one line, not a crash
     out_path = path / "eval.json" if path.is_dir() else path.with_suffix(".eval.json")
     device = _device(args.device)
     network = QNetwork(num_actions, config.history_frames, bf16=use_bf16(config.precision, device))

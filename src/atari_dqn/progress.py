@@ -25,9 +25,9 @@ class Progress:
         self.tty = self.stream.isatty() if tty is None else tty
         self.total = total_frames
         self.interval_s = 0.5 if self.tty else plain_interval_s
-        self._start_time = time.monotonic()
-        self._start_frames = start_frames
-        self._last = self._start_time
+        self._last = time.monotonic()
+        self._last_frames = start_frames
+        self._rate: float | None = None
         self._bar = None
         if self.tty:
             from tqdm import tqdm
@@ -40,14 +40,17 @@ class Progress:
         now = time.monotonic()
         if not force and now - self._last < self.interval_s:
             return
-        self._last = now
         score_text = "-" if score is None else f"{score:.1f}"
         if self._bar is not None:
             self._bar.update(frames - self._shown)
             self._shown = frames
             self._bar.set_postfix_str(f"score {score_text}  eps {epsilon:.3f}", refresh=True)
+            self._last = now
             return
-        rate = (frames - self._start_frames) / max(now - self._start_time, 1e-9)
+        recent = (frames - self._last_frames) / max(now - self._last, 1e-9)
+        # A smoothed recent rate: the random warm-up runs several times faster than learning.
+        rate = recent if self._rate is None else 0.5 * self._rate + 0.5 * recent
+        self._rate, self._last, self._last_frames = rate, now, frames
         left = (self.total - frames) / rate if rate > 0 else float("inf")
         left_text = _duration(left) if left != float("inf") else "?"
         print(f"frames {frames:,}/{self.total:,} ({100 * frames / self.total:.1f}%)  {rate:,.0f} frames/s  "

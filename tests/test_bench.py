@@ -1,0 +1,31 @@
+"""`atari-dqn bench` measures every part on a real ROM and reports them together."""
+
+import json
+
+from atari_dqn.cli import main
+
+KEYS = ("env_steps_per_s", "updates_per_s", "train_steps_per_s", "replay_bytes_per_transition",
+        "replay_sample_us", "act_us", "predicted_train_steps_per_s", "loop_efficiency")
+
+
+def test_bench_reports_every_part_and_the_whole(capsys):
+    assert main(["bench", "--game", "Pong", "--seconds", "0.3", "--envs", "2", "--device", "cpu", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["game"] == "pong" and report["num_envs"] == 2 and report["device"] == "cpu"
+    assert report["torch"] and report["torch_threads"] >= 1
+    for key in KEYS:
+        assert report[key] > 0, key
+    # Frames stored once: the Nature-size memory costs one 84x84 frame plus a few bytes per transition.
+    assert 84 * 84 <= report["replay_bytes_per_transition"] <= 7_200
+    predicted = 1 / (1 / report["env_steps_per_s"] + 1 / (4 * report["updates_per_s"]))
+    assert abs(report["predicted_train_steps_per_s"] - predicted) < 1e-6 * predicted
+    if report["precision"] == "bf16":
+        assert report["updates_per_s_fp32"] > 0
+
+
+def test_bench_text_report_is_one_aligned_line_per_number(capsys):
+    assert main(["bench", "--game", "pong", "--seconds", "0.2", "--envs", "1", "--device", "cpu"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    names = [line.split()[0] for line in lines]
+    for key in KEYS:
+        assert key in names
