@@ -66,9 +66,9 @@ class Config:
     epsilon_decay_frames: int = _f(1_000_000, "frames over which epsilon goes from start to end", min=1)
 
     # Evaluation.
-    eval_episodes: int = _f(30, "episodes of the final evaluation", min=1, max=100_000)
-    eval_epsilon: float = _f(0.05, "epsilon during evaluation", min=0.0, max=1.0)
-    eval_period_frames: int = _f(1_000_000, "evaluate every this many training frames (0: only at the end)", min=0)
+    eval_episodes: int = _f(30, "episodes of `atari-dqn eval` unless --episodes says otherwise", min=1, max=100_000)
+    eval_epsilon: float = _f(0.05, "epsilon of every evaluation unless --epsilon says otherwise", min=0.0, max=1.0)
+    eval_period_frames: int = _f(1_000_000, "a periodic evaluation every this many training frames (0: none)", min=0)
     periodic_eval_episodes: int = _f(5, "episodes of each periodic evaluation during training", min=1, max=100_000)
 
     # Numerics.
@@ -230,3 +230,30 @@ def load_config(path: Path) -> Config:
     except (OSError, ValueError) as e:
         raise UserError(f"cannot read config {path}: {e}") from None
     return config_from_dict(data)
+
+
+def _format(value: Any) -> str:
+    """A value as `--set` would take it: 50_000_000, 0.00025, true."""
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, int):
+        return f"{value:_}"
+    return str(value)
+
+
+def settings_table() -> str:
+    """Every setting as a markdown table (docs/settings.md holds it; a test keeps the two equal)."""
+    report = PRESETS["report"]
+    lines = ["| setting | nature | report | meaning |", "| --- | --- | --- | --- |"]
+    for f in dataclasses.fields(Config):
+        meta = f.metadata
+        allowed = ""
+        if meta.get("choices"):
+            allowed = f" ({' / '.join(meta['choices'])})"
+        elif meta.get("min") is not None or meta.get("max") is not None:
+            lo = "-inf" if meta.get("min") is None else _format(meta["min"])
+            hi = "inf" if meta.get("max") is None else _format(meta["max"])
+            allowed = f" [{lo}, {hi}]"
+        other = f"`{_format(report[f.name])}`" if f.name in report else ""
+        lines.append(f"| `{f.name}` | `{_format(f.default)}` | {other} | {meta['help']}{allowed} |")
+    return "\n".join(lines) + "\n"

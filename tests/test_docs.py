@@ -1,0 +1,26 @@
+"""The documents say what the code does."""
+
+from pathlib import Path
+
+from atari_dqn.config import FIELDS, settings_table
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_settings_page_is_the_code_s_own_table():
+    text = (ROOT / "docs" / "settings.md").read_text()
+    assert text[text.index("| setting |"):] == settings_table(), "regenerate docs/settings.md from settings_table()"
+
+
+def test_every_setting_the_docs_tell_users_to_set_exists():
+    import re
+
+    for page in ("README.md", "docs/deviations.md", "docs/checkpoints.md"):
+        named = set(re.findall(r"--set ([a-z_]+)=", (ROOT / page).read_text()))
+        assert named <= set(FIELDS), (page, named - set(FIELDS))
+
+
+def test_readme_opens_with_the_two_commands_and_ci_runs_the_test_one():
+    readme = (ROOT / "README.md").read_text()
+    assert "make train" in readme and "make test" in readme
+    assert "make test" in (ROOT / ".ci" / "run").read_text()
