@@ -27,6 +27,19 @@ MODEL_FORMAT = "atari-dqn-model-1"
 CHECKPOINT_FORMAT = "atari-dqn-checkpoint-1"
 
 
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _fsync_file(path: Path) -> None:
+    with open(path, "rb") as f:
+        os.fsync(f.fileno())
+
+
 def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
     """Call `write(tmp)` on a temporary file beside `path`, fsync it, and rename it onto `path`."""
     path = Path(path)
@@ -38,17 +51,12 @@ def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)
-        with open(tmp, "rb+") as f:
-            os.fsync(f.fileno())
+        _fsync_file(tmp)
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
-    dir_fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(dir_fd)
-    finally:
-        os.close(dir_fd)
+    _fsync_dir(path.parent)
 
 
 def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
@@ -107,19 +115,6 @@ STATE_FILE = "state.pt"
 REPLAY_FILE = "replay.npz"
 
 
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _fsync_file(path: Path) -> None:
-    with open(path, "rb") as f:
-        os.fsync(f.fileno())
-
-
 def complete_checkpoints(run_dir: Path) -> list[Path]:
     """The run's complete checkpoint directories, oldest first (named by their frame count)."""
     root = Path(run_dir) / CHECKPOINTS_DIR
@@ -144,8 +139,7 @@ def save_run_checkpoint(run_dir: Path, frames: int, state: dict[str, Any],
     tmp = Path(tempfile.mkdtemp(prefix=".tmp-", dir=root))
     final = root / f"{frames:015d}"
     try:
-        torch.save({**state, "format": CHECKPOINT_FORMAT}, tmp / STATE_FILE)
-        _fsync_file(tmp / STATE_FILE)
+        save_checkpoint(tmp / STATE_FILE, state)
         if write_replay is not None:
             write_replay(tmp / REPLAY_FILE)
             _fsync_file(tmp / REPLAY_FILE)

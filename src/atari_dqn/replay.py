@@ -150,9 +150,6 @@ class ReplayMemory:
 
     def sample(self, batch_size: int, max_tries: int = 100) -> Batch:
         """A uniform minibatch over the sampleable transitions."""
-        streams = np.empty(0, dtype=np.int64)
-        positions = np.empty(0, dtype=np.int64)
-        returns = discounts = next_positions = np.empty(0)
         parts: list[tuple[np.ndarray, ...]] = []
         have = 0
         for _ in range(max_tries):
