@@ -40,6 +40,8 @@ class Progress:
         now = time.monotonic()
         if not force and now - self._last < self.interval_s:
             return
+        if force and not self.tty and frames == self._last_frames and self._rate is not None:
+            return  # that line was just printed
         score_text = "-" if score is None else f"{score:.1f}"
         if self._bar is not None:
             self._bar.update(frames - self._shown)
