@@ -293,3 +293,26 @@ def test_export_to_an_unwritable_place_ends_in_one_line(tmp_path, cpu, capsys):
     assert main(["export", str(tmp_path / "run"), str(tmp_path / "no" / "such" / "dir" / "m.safetensors")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "cannot write" in err[0]
+
+
+def test_python_rng_is_restored_too(tmp_path, cpu):
+    trainer = Trainer(small_config(), tmp_path, cpu, progress=False, tensorboard=False)
+    trainer.run(until_steps=300)
+    random.seed(99)
+    trainer.save_checkpoint()
+    expected = random.random()
+    random.seed(0)
+    Trainer.resume(tmp_path, cpu, progress=False, tensorboard=False)
+    assert random.random() == expected
+
+
+def test_a_full_disk_outside_checkpoints_is_one_line_too(tmp_path, capsys, monkeypatch):
+    from atari_dqn import cli
+
+    def full(args):
+        raise OSError(errno.ENOSPC, "No space left on device", str(tmp_path / "train.csv"))
+
+    monkeypatch.setitem(cli.COMMANDS, "train", full)
+    assert cli.main(["train"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"atari-dqn: error: No space left on device ({tmp_path / 'train.csv'})"]

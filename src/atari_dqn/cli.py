@@ -282,6 +282,10 @@ def main(argv: list[str] | None = None) -> int:
     except UserError as e:
         print(f"atari-dqn: error: {e}", file=sys.stderr)
         return EXIT_USAGE
+    except OSError as e:  # a full disk or an unwritable file anywhere else: still one line
+        where = f" ({e.filename})" if e.filename else ""
+        print(f"atari-dqn: error: {e.strerror or e}{where}", file=sys.stderr)
+        return EXIT_USAGE
     except KeyboardInterrupt:
         print("atari-dqn: interrupted", file=sys.stderr)
         return 130

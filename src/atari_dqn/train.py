@@ -9,6 +9,7 @@ updates are due so that there is one update per
 from __future__ import annotations
 
 import json
+import random
 import shutil
 import signal
 import time
@@ -76,6 +77,11 @@ class StopFlag:
 
     def __bool__(self) -> bool:
         return self.signal_name is not None
+
+
+def _as_tuples(value: Any) -> Any:
+    """random.setstate wants the tuples that a round trip through a checkpoint may turn into lists."""
+    return tuple(_as_tuples(v) for v in value) if isinstance(value, (list, tuple)) else value
 
 
 class Trainer:
@@ -305,6 +311,7 @@ class Trainer:
             "agent": self.agent.state_dict(),
             "replay_rng": self.replay.rng.bit_generator.state,
             "torch_rng": torch.get_rng_state(),
+            "python_rng": random.getstate(),
             "heldout": None if self.heldout is None else t(self.heldout.copy()),
             "episodes": {
                 "obs": t(self.obs.copy()), "lives": t(np.asarray(self.lives).copy()), "score": t(self.score.copy()),
@@ -326,6 +333,7 @@ class Trainer:
             self.agent.load_state_dict(state["agent"])
             self.replay.rng.bit_generator.state = state["replay_rng"]
             torch.set_rng_state(state["torch_rng"])
+            random.setstate(_as_tuples(state["python_rng"]))
             self.heldout = None if state["heldout"] is None else state["heldout"].numpy()
             episodes = state["episodes"]
             self.score = episodes["score"].numpy().copy()
@@ -388,6 +396,10 @@ class Trainer:
         return False
 
     def save_model(self) -> None:
-        checkpoint.save_model(self.run_dir / MODEL_NAME, self.agent.online, self.config, self.env.num_actions)
+        try:
+            checkpoint.save_model(self.run_dir / MODEL_NAME, self.agent.online, self.config, self.env.num_actions)
+        except OSError as e:
+            raise UserError(f"cannot write {self.run_dir / MODEL_NAME}: {e.strerror or e}; "
+                            f"the checkpoints in {self.run_dir} are intact") from None
         (self.run_dir / "summary.json").write_text(json.dumps({
             "frames": self.frames, **self.counters.__dict__, "protocol": self.protocol.to_dict()}, indent=2) + "\n")
