@@ -14,7 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from atari_dqn.networks import NatureTorso, QHead, QNetwork, cpu_has_amx_bf16, use_bf16
+from atari_dqn.networks import NatureTorso, QHead, QNetwork, cpu_has_bf16, use_bf16
 
 B = 2  # tiny batches: the machine is shared
 
@@ -211,5 +211,17 @@ def test_use_bf16_resolves_the_precision_setting():
     cpu = torch.device("cpu")
     assert use_bf16("fp32", cpu) is False
     assert use_bf16("bf16", cpu) is True
-    assert use_bf16("auto", cpu) is cpu_has_amx_bf16()
-    assert use_bf16("auto", torch.device("cuda")) is False  # auto means bf16 only on AMX CPUs
+    assert use_bf16("auto", cpu) is cpu_has_bf16()
+    assert use_bf16("auto", torch.device("cuda")) is False  # auto means bf16 only on CPUs with native bf16
+
+
+@pytest.mark.parametrize("flags, expected", [
+    ("fpu sse2 avx512f amx_bf16 amx_tile", True),   # Intel Sapphire Rapids and later
+    ("fpu sse2 avx512f avx512_bf16", True),         # AMD Zen 4, Intel Cooper Lake
+    ("fpu sse2 avx2 avx512f avx512bw", False),      # AVX-512 without bf16
+])
+def test_cpu_has_bf16_reads_the_cpu_flags(tmp_path, flags, expected):
+    info = tmp_path / "cpuinfo"
+    info.write_text(f"processor\t: 0\nmodel name\t: test\nflags\t\t: {flags}\n\n")
+    assert cpu_has_bf16(str(info)) is expected
+    assert cpu_has_bf16(str(tmp_path / "missing")) is False

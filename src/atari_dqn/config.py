@@ -72,7 +72,7 @@ class Config:
     periodic_eval_episodes: int = _f(5, "episodes of each periodic evaluation during training", min=1, max=100_000)
 
     # Numerics.
-    precision: str = _f("auto", "network arithmetic: auto (bf16 on CPUs with AMX), fp32 or bf16",
+    precision: str = _f("auto", "network arithmetic: auto (bf16 on CPUs with AMX or AVX-512 BF16), fp32 or bf16",
                         choices=("auto", "fp32", "bf16"))
 
     # Logging and checkpoints.

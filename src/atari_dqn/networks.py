@@ -4,8 +4,9 @@ A Q-network is a torso (pixels to features) followed by a head (features to acti
 PyTorch's default layer initialisation, uniform in +-1/sqrt(fan_in) for weights and biases, is
 the same as the Torch7 default that DeepMind's released DQN code used.
 
-On CPUs with AMX the torso can run in bfloat16 autocast with channels-last tensors, about 1.5x
-faster per update here; the head and everything after it (targets, loss) stay in float32.
+On CPUs with native bfloat16 (AMX, or AVX-512 BF16) the torso can run in bfloat16 autocast with
+channels-last tensors, about 1.4x more updates per second on this project's machines; the head
+and everything after it (targets, loss) stay in float32.
 """
 
 from __future__ import annotations
@@ -67,17 +68,20 @@ class QNetwork(nn.Module):
         return self.head(features.float())
 
 
-def cpu_has_amx_bf16() -> bool:
-    """Whether this CPU has AMX bfloat16 tiles (Linux: read from /proc/cpuinfo)."""
+BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
+
+
+def cpu_has_bf16(cpuinfo: str = "/proc/cpuinfo") -> bool:
+    """Whether this CPU computes bfloat16 natively: AMX tiles or AVX-512 BF16 (read from Linux's cpuinfo)."""
     try:
-        with open("/proc/cpuinfo") as f:
-            return any(line.startswith("flags") and " amx_bf16" in line for line in f)
+        with open(cpuinfo) as f:
+            return any(line.startswith("flags") and set(line.split()) & set(BF16_CPU_FLAGS) for line in f)
     except OSError:
         return False
 
 
 def use_bf16(precision: str, device: torch.device) -> bool:
-    """Resolve the `precision` setting: `auto` means bfloat16 on a CPU with AMX, float32 elsewhere."""
+    """Resolve the `precision` setting: `auto` means bfloat16 on a CPU with native bfloat16, float32 elsewhere."""
     if precision == "auto":
-        return device.type == "cpu" and cpu_has_amx_bf16()
+        return device.type == "cpu" and cpu_has_bf16()
     return precision == "bf16"
