@@ -68,14 +68,14 @@ class QNetwork(nn.Module):
         return self.head(features.float())
 
 
-BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
+BF16_CPU_FLAGS = frozenset({"amx_bf16", "avx512_bf16"})
 
 
 def cpu_has_bf16(cpuinfo: str = "/proc/cpuinfo") -> bool:
     """Whether this CPU computes bfloat16 natively: AMX tiles or AVX-512 BF16 (read from Linux's cpuinfo)."""
     try:
         with open(cpuinfo) as f:
-            return any(line.startswith("flags") and set(line.split()) & set(BF16_CPU_FLAGS) for line in f)
+            return any(line.startswith("flags") and not BF16_CPU_FLAGS.isdisjoint(line.split()) for line in f)
     except OSError:
         return False
 
