@@ -140,14 +140,47 @@ def test_train_bad_envs(capsys, value):
     assert "--envs" in line
 
 
-def test_train_overflowing_frames(capsys):
-    run_error(capsys, "train", "--game", "catch", "--device", "cuda", "--frames", "1e400")
+@pytest.mark.parametrize("value", ["1e400", "2e12", "1000000000001"])
+def test_train_frames_past_the_bound_are_refused(capsys, value):
+    line = run_error(capsys, "train", "--game", "catch", "--device", "cpu", "--frames", value)
+    assert "--frames" in line and len(line) < 200
 
 
+def test_train_frames_at_the_bound_are_accepted(recorded, tmp_path):
+    with pytest.raises(_Recorded):
+        main(["train", "--game", "catch", "--device", "cpu", "--frames", "1e12", "--run-dir", str(tmp_path / "r")])
+    assert recorded["config"].total_frames == 10**12
+
+
+def test_train_without_frames_trains_the_paper_s_200m(recorded, tmp_path):
+    with pytest.raises(_Recorded):
+        main(["train", "--device", "cpu", "--run-dir", str(tmp_path / "r")])
+    config = recorded["config"]
+    assert config.total_frames == 200_000_000 and config.game == "demon_attack"
+    assert config.epsilon_decay_after_replay_start_steps == 1_000_000
+
+
+no_gpu = pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without a CUDA GPU")
+needs_gpu = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+
+
+@no_gpu
 def test_train_device_cuda_without_gpu(capsys):
-    assert torch.cuda.is_available() is False, "this test expects a machine without a CUDA GPU"
     line = run_error(capsys, "train", "--game", "catch", "--device", "cuda")
     assert "--device cuda" in line
+
+
+@needs_gpu
+def test_train_device_cuda_with_a_gpu_reaches_the_trainer(recorded, tmp_path):
+    with pytest.raises(_Recorded):
+        main(["train", "--game", "catch", "--device", "cuda", "--run-dir", str(tmp_path / "r")])
+    assert recorded["device"].type == "cuda"
+
+
+def test_train_device_auto_picks_what_the_machine_has(recorded, tmp_path):
+    with pytest.raises(_Recorded):
+        main(["train", "--game", "catch", "--run-dir", str(tmp_path / "r")])
+    assert recorded["device"].type == ("cuda" if torch.cuda.is_available() else "cpu")
 
 
 def test_train_bad_device_name(capsys):
@@ -181,7 +214,8 @@ def test_train_run_dir_is_a_file(capsys, tmp_path):
     path = tmp_path / "notadir"
     path.write_text("keep me")
     try:
-        run_error(capsys, "train", "--game", "catch", "--device", "cpu", "--run-dir", str(path))
+        line = run_error(capsys, "train", "--game", "catch", "--device", "cpu", "--run-dir", str(path))
+        assert "is a file, not a directory" in line
     finally:
         assert path.read_text() == "keep me"
 
@@ -217,13 +251,19 @@ def test_train_builds_the_config_from_the_flags(recorded, tmp_path, capsys):
     assert recorded["progress"] is False
 
 
-def test_train_force_reuses_a_non_empty_run_dir(recorded, tmp_path):
+def test_train_force_clears_what_a_run_wrote_and_nothing_else(recorded, tmp_path):
     run_dir = tmp_path / "run"
-    run_dir.mkdir()
-    (run_dir / "old.txt").write_text("x")
+    (run_dir / "checkpoints" / "frames-000004000").mkdir(parents=True)
+    (run_dir / "tensorboard").mkdir()
+    written = ["config.json", "train.csv", "episodes.csv", "evals.csv", "summary.json", "model.safetensors",
+               "eval-nature-eps0.05-30ep-seed0.json"]
+    for name in written:
+        (run_dir / name).write_text("old")
+    (run_dir / "notes.txt").write_text("mine")
     with pytest.raises(_Recorded):
         main(["train", "--game", "catch", "--device", "cpu", "--run-dir", str(run_dir), "--force"])
     assert recorded["run_dir"] == run_dir
+    assert sorted(p.name for p in run_dir.iterdir()) == ["notes.txt"]
 
 
 def test_train_empty_existing_run_dir_is_fine(recorded, tmp_path):
@@ -233,14 +273,11 @@ def test_train_empty_existing_run_dir_is_fine(recorded, tmp_path):
         main(["train", "--game", "catch", "--device", "cpu", "--run-dir", str(run_dir)])
 
 
-@pytest.mark.parametrize("pair, field, value", [("seed=5", "seed", 5), ("game=pong", "game", "pong")])
-def test_train_set_of_a_flag_setting_is_not_silently_dropped(recorded, tmp_path, capsys, pair, field, value):
-    try:
-        code = main(["train", "--device", "cpu", "--run-dir", str(tmp_path / "run"), "--set", pair])
-    except _Recorded:
-        assert getattr(recorded["config"], field) == value
-    else:
-        assert code == 2  # refusing with a message pointing at the flag is fine too
+@pytest.mark.parametrize("pair, flag", [("seed=5", "--seed"), ("game=pong", "--game"), ("preset=report", "--preset")])
+def test_train_set_of_a_flag_setting_points_at_the_flag(recorded, tmp_path, capsys, pair, flag):
+    line = run_error(capsys, "train", "--device", "cpu", "--run-dir", str(tmp_path / "run"), "--set", pair)
+    assert f"use {flag} instead" in line
+    assert recorded == {}
 
 
 # --- eval ---------------------------------------------------------------------------------------------
@@ -282,7 +319,7 @@ def test_eval_corrupt_model_file(capsys, tmp_path, data):
     line = run_error(capsys, "eval", str(path))
     assert str(path) in line
     assert path.read_bytes() == data
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["model.safetensors"]  # no eval.json written
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["model.safetensors"]  # no eval file written
 
 
 def test_eval_corrupt_model_in_run_dir(capsys, tmp_path):
@@ -291,7 +328,7 @@ def test_eval_corrupt_model_in_run_dir(capsys, tmp_path):
     (run_dir / "model.safetensors").write_bytes(b"garbage" * 10)
     line = run_error(capsys, "eval", str(run_dir))
     assert "model.safetensors" in line
-    assert not (run_dir / "eval.json").exists()
+    assert not list(run_dir.glob("eval*.json"))
 
 
 def test_eval_foreign_safetensors_file(capsys, tmp_path):
@@ -374,15 +411,15 @@ def test_bench_unknown_game(capsys):
     assert "demon_attack" in line
 
 
+@no_gpu
 def test_bench_device_cuda_without_gpu(capsys):
-    assert torch.cuda.is_available() is False
     line = run_error(capsys, "bench", "--game", "pong", "--device", "cuda")
     assert "--device cuda" in line
 
 
 @pytest.mark.parametrize("value", ["nan", "inf"])
 def test_bench_non_finite_seconds_rejected(capsys, value):
-    run_error(capsys, "bench", "--game", "pong", "--seconds", value)
+    assert "--seconds" in run_error(capsys, "bench", "--game", "pong", "--seconds", value)
 
 
 # --- games --------------------------------------------------------------------------------------------
@@ -399,6 +436,21 @@ def test_games_lists_the_games(capsys):
 
 
 # --- one real process -----------------------------------------------------------------------------------
+
+def _cli_env():
+    src = str(Path(atari_dqn.__file__).resolve().parents[1])
+    return {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [src, os.environ.get("PYTHONPATH")]))}
+
+
+def test_games_into_a_closed_pipe_ends_quietly(tmp_path):
+    """`atari-dqn games | head`: the reader leaves before the output is written; no 'Broken pipe'."""
+    proc = subprocess.Popen([sys.executable, "-m", "atari_dqn.cli", "games"], cwd=tmp_path, env=_cli_env(),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc.stdout.close()  # long before the child has imported anything
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=120) == 141
+    assert err == ""
+
 
 def test_subprocess_exit_code_and_no_traceback(tmp_path):
     src = str(Path(atari_dqn.__file__).resolve().parents[1])

@@ -43,13 +43,14 @@ NATURE = {
     "epsilon_schedule": "linear",
     "epsilon_start": 1.0,
     "epsilon_end": 0.1,
-    "epsilon_decay_frames": 1_000_000,
+    "epsilon_decay_after_replay_start_steps": 1_000_000,  # 4M frames, counted from the replay start
     "replay_start_steps": 50_000,
     "noop_max_steps": 30,
     "eval_epsilon": 0.05,
     "eval_episodes": 30,
     "clip_rewards": True,
-    "total_frames": 50_000_000,
+    "total_frames": 200_000_000,  # the paper's "50 million frames" are agent steps
+    "fire_reset": False,  # the paper's agent pressed FIRE itself
     "protocol": "nature",
     "preset": "nature",
 }
@@ -62,10 +63,17 @@ def test_defaults_are_the_nature_table(name, value):
     assert type(getattr(config, name)) is type(value)
 
 
+def test_the_paper_trains_50m_agent_steps_and_decays_epsilon_over_the_first_4m_frames_of_learning():
+    config = Config()
+    assert config.total_frames // config.action_repeat_frames == 50_000_000
+    decay_end_frames = (config.replay_start_steps + config.epsilon_decay_after_replay_start_steps) \
+        * config.action_repeat_frames
+    assert decay_end_frames == 4_200_000
+
+
 def test_target_period_in_updates_is_2500():
     config = Config()
     assert config.target_update_period_updates == 2_500
-    assert config.target_update_period_steps // config.update_period_steps == 2_500
     assert Config(target_update_period_steps=30_000).target_update_period_updates == 7_500
     assert Config(update_period_steps=1).target_update_period_updates == 10_000
     # never 0, even when the target period is shorter than the update period
@@ -176,12 +184,18 @@ def test_parse_count_decimal_fractions_with_suffix(text, value):
     assert parse_count(text) == value
 
 
-def test_parse_count_huge_exponent_raises_value_error_or_parses():
-    try:
-        value = parse_count("1e400")
-    except ValueError:
-        return
-    assert value == 10**400
+@pytest.mark.parametrize("text", ["1e400", "1e19", "-2e18", "1000000000000000001"])
+def test_parse_count_refuses_counts_past_1e18(text):
+    with pytest.raises(ValueError, match="too large"):
+        parse_count(text)
+    assert parse_count("1e18") == 10**18
+
+
+def test_a_huge_count_in_set_is_one_line_naming_the_field():
+    with pytest.raises(UserError) as error:
+        parse_overrides(["total_frames=1e400"])
+    message = _one_line(error)
+    assert "total_frames" in message and "too large" in message and len(message) < 100
 
 
 # --- parse_overrides --------------------------------------------------------------------------------
@@ -285,7 +299,8 @@ def test_bad_value_type_raises_naming_the_field(pair, field):
     ("num_envs=0", "num_envs", "[1, 256]"),
     ("num_envs=257", "num_envs", "[1, 256]"),
     ("batch_size=-1", "batch_size", "[1, 65536]"),
-    ("total_frames=0", "total_frames", "[1, inf]"),
+    ("total_frames=0", "total_frames", "[1, 1000000000000]"),
+    ("total_frames=2e12", "total_frames", "[1, 1000000000000]"),
     ("history_frames=17", "history_frames", "[1, 16]"),
 ])
 def test_out_of_range_raises_naming_the_field_and_range(pair, field, bounds):
@@ -324,12 +339,14 @@ def test_nan_is_rejected(pair):
         make_config("nature", parse_overrides([pair]))
 
 
-def test_preset_label_matches_its_settings():
-    try:
-        config = make_config("nature", parse_overrides(["preset=report"]))
-    except UserError:
-        return  # refusing to relabel is fine too
-    assert config.to_dict() == make_config(config.preset).to_dict()
+def test_the_preset_label_cannot_be_set_apart_from_its_settings():
+    """`preset` names the settings a run started from, so neither --set nor an override may relabel it."""
+    with pytest.raises(UserError) as error:
+        parse_overrides(["preset=report"])
+    assert "--preset" in _one_line(error)
+    with pytest.raises(UserError) as error:
+        make_config("nature", {"preset": "report"})
+    assert "preset" in _one_line(error)
 
 
 # --- Config / make_config validation ----------------------------------------------------------------
@@ -366,10 +383,19 @@ def test_batch_may_not_exceed_replay_start():
     assert make_config("nature", {"batch_size": 32, "replay_start_steps": 32}).batch_size == 32
 
 
-def test_replay_capacity_must_fit_the_streams():
-    with pytest.raises(UserError):
-        make_config("nature", {"replay_capacity_steps": 20, "replay_start_steps": 20, "batch_size": 20,
-                               "num_envs": 4})
+def test_replay_capacity_must_fit_the_streams_by_the_memory_s_own_rule():
+    """One capacity rule: the smallest capacity the config accepts is one the memory can be built with."""
+    from atari_dqn.replay import ReplayMemory
+
+    small = {"replay_start_steps": 8, "batch_size": 8, "num_envs": 4}
+    with pytest.raises(UserError) as error:
+        make_config("nature", {"replay_capacity_steps": 23, **small})  # 5 slots a stream; 6 are needed
+    assert "replay_capacity_steps" in _one_line(error)
+    config = make_config("nature", {"replay_capacity_steps": 24, **small})
+    memory = ReplayMemory(config.replay_capacity_steps, config.num_envs, history=config.history_frames)
+    assert memory.slots_per_stream == 6
+    with pytest.raises(ValueError):
+        ReplayMemory(23, 4, history=4)
 
 
 @pytest.mark.parametrize("name, value", [

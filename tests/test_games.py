@@ -59,6 +59,20 @@ def test_unknown_game_names_closest_on_one_line():
     assert "atari-dqn games" in message
 
 
+@pytest.mark.parametrize("typed, suggested", [
+    ("DemonAtack", "DemonAttack"),
+    ("demon_atack", "demon_attack"),
+    ("demonatack", "demon_attack"),
+    ("ALE/DemonAtack-v5", "ALE/DemonAttack-v5"),
+    ("ale/demon_atack-v5", "ale/demon_attack-v5"),
+    ("DemonAtackNoFrameskip-v4", "DemonAttackNoFrameskip-v4"),
+    ("SpaceInvadrs", "SpaceInvaders"),
+])
+def test_the_suggestion_is_spelt_the_way_the_user_spelt_the_name(typed, suggested):
+    assert _closest(typed)[0] == suggested
+    assert normalize_game(suggested) == normalize_game(suggested.lower())  # and it is accepted
+
+
 def _closest(name: str) -> list[str]:
     with pytest.raises(UserError) as caught:
         normalize_game(name)

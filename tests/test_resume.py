@@ -24,7 +24,7 @@ from atari_dqn.train import Trainer
 def small_config(game="catch", **overrides):
     values = dict(game=game, num_envs=2, total_frames=4 * 1_600, replay_capacity_steps=4_000,
                   replay_start_steps=300, batch_size=8, target_update_period_steps=200,
-                  epsilon_decay_frames=4_000, eval_period_frames=0, log_period_steps=200,
+                  epsilon_decay_after_replay_start_steps=700, eval_period_frames=0, log_period_steps=200,
                   heldout_states=32, checkpoint_period_frames=10**9)
     values.update(overrides)
     return make_config("nature", values)
@@ -231,7 +231,7 @@ def test_export_gives_a_weights_only_file_that_eval_accepts(tmp_path, cpu):
     for name, value in t.agent.online.state_dict().items():
         assert torch.equal(tensors[name], value)
     assert main(["eval", str(out), "--episodes", "2", "--device", "cpu"]) == 0
-    assert (tmp_path / "exported.eval.json").exists()
+    assert (tmp_path / "exported.eval-nature-eps0.05-2ep-seed0.json").exists()
 
 
 @pytest.mark.parametrize("args, message", [

@@ -25,10 +25,12 @@ def catch_config(**overrides):
     steps = overrides.pop("steps", 6_000)
     values = dict(game="catch", num_envs=4, total_frames=4 * steps, replay_capacity_steps=20_000,
                   replay_start_steps=500, update_period_steps=1, target_update_period_steps=500,
-                  learning_rate=0.001, epsilon_decay_frames=2 * steps, epsilon_end=0.05,
+                  learning_rate=0.001, epsilon_end=0.05,
                   eval_period_frames=0, log_period_steps=1_000, heldout_states=100,
                   checkpoint_period_frames=10**9)
     values.update(overrides)
+    # epsilon reaches its end half-way through the run
+    values.setdefault("epsilon_decay_after_replay_start_steps", max(1, steps // 2 - values["replay_start_steps"]))
     return make_config("nature", values)
 
 
@@ -76,8 +78,10 @@ def test_run_directory_holds_config_metrics_checkpoint_and_model(tmp_path, cpu):
     train = rows(tmp_path / "train.csv")
     assert [int(r["steps"]) for r in train] == [500, 1000, 1500]
     assert train[-1]["loss"] and train[-1]["mean_q"] and train[-1]["heldout_max_q"]
-    # Past the 200-step random warm-up, epsilon follows the linear schedule in frames (2,000 at step 500).
-    assert float(train[0]["epsilon"]) == pytest.approx(1.0 - 0.95 * (500 * 4) / config.epsilon_decay_frames)
+    # Past the 200-step random warm-up, epsilon falls linearly, counted in agent steps from the replay start.
+    decay = config.epsilon_decay_after_replay_start_steps
+    assert decay == 550
+    assert float(train[0]["epsilon"]) == pytest.approx(1.0 - 0.95 * (500 - 200) / decay)
     assert any((tmp_path / "tensorboard").iterdir())
     assert [p.name for p in complete_checkpoints(tmp_path)] == ["000000000002000", "000000000004000", "000000000006000"]
     assert (tmp_path / "model.safetensors").stat().st_size > 0
@@ -105,7 +109,7 @@ def test_real_rom_smoke_train_checkpoint_and_eval(tmp_path):
     evaluation = _cli("eval", str(run), "--episodes", "2", "--epsilon", "0.5", timeout=600)
     assert evaluation.returncode == 0, evaluation.stderr
     assert "human-normalized" in evaluation.stdout
-    result = json.loads((run / "eval.json").read_text())
+    result = json.loads((run / "eval-nature-eps0.5-2ep-seed0.json").read_text())
     assert len(result["scores"]) == 2 and result["protocol"]["name"] == "nature"
     assert result["epsilon"] == 0.5 and all(s >= 0 for s in result["scores"])
     assert all(0 < n <= 18_000 for n in result["lengths_frames"])

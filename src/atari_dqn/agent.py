@@ -47,7 +47,6 @@ class Agent:
     def __init__(self, num_actions: int, config: Config, device: torch.device) -> None:
         self.num_actions = num_actions
         self.device = device
-        self.gamma = config.gamma
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(config.seed)
             self.online = QNetwork(num_actions, config.history_frames,

@@ -48,6 +48,16 @@ def _positive_count(text: str) -> int:
     return value
 
 
+def _frame_count(text: str) -> int:
+    """A training length: a positive count no larger than the config allows."""
+    from atari_dqn.config import MAX_FRAMES
+
+    value = _positive_count(text)
+    if value > MAX_FRAMES:
+        raise argparse.ArgumentTypeError(f"at most {MAX_FRAMES:.0e} frames, got {text!r}")
+    return value
+
+
 def _number(accept: Callable[[float], bool], wanted: str) -> Callable[[str], float]:
     """An argparse type: a float for which `accept` holds, else an error saying what is `wanted`."""
     def parse(text: str) -> float:
@@ -72,7 +82,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("train", help="train an agent, or resume a run")
     p.add_argument("--game", help="any ALE game, e.g. DemonAttack, pong, ALE/Breakout-v5 (default DemonAttack)")
     p.add_argument("--preset", help="nature (Extended Data Table 1, the default) or report (the DemonAttack report)")
-    p.add_argument("--frames", type=_positive_count, help="training length in frames, e.g. 50M (default: the preset's)")
+    p.add_argument("--frames", type=_frame_count,
+                   help="training length in emulator frames, e.g. 10M (default: the paper's 200M)")
     p.add_argument("--seed", type=int)
     p.add_argument("--resume", type=Path, metavar="RUN_DIR",
                    help="continue this run from its newest checkpoint (--frames may extend it)")
@@ -171,9 +182,10 @@ def _clear_run_dir(run_dir: Path) -> None:
 
     from atari_dqn.checkpoint import CHECKPOINTS_DIR
 
-    for name in ("config.json", "episodes.csv", "train.csv", "evals.csv", "summary.json", "eval.json",
-                 "model.safetensors"):
+    for name in ("config.json", "episodes.csv", "train.csv", "evals.csv", "summary.json", "model.safetensors"):
         (run_dir / name).unlink(missing_ok=True)
+    for path in run_dir.glob("eval-*.json"):
+        path.unlink()
     for name in (CHECKPOINTS_DIR, "tensorboard"):
         shutil.rmtree(run_dir / name, ignore_errors=True)
 
@@ -199,18 +211,24 @@ def _load_weights(path: Path):
     raise UserError(f"no run directory or model file at {path}")
 
 
+def eval_path(path: Path, protocol: str, epsilon: float, episodes: int, seed: int) -> Path:
+    """Where `eval` writes its result: one file per protocol, epsilon, episode count and seed, in the
+    run directory or beside the model file, so that no evaluation overwrites another."""
+    name = f"eval-{protocol}-eps{epsilon:g}-{episodes}ep-seed{seed}.json"
+    return path / name if path.is_dir() else path.with_name(f"{path.stem}.{name}")
+
+
 def cmd_eval(args: argparse.Namespace) -> int:
     import torch
 
     from atari_dqn.evaluate import evaluate
     from atari_dqn.games import display_name, normalize_game
     from atari_dqn.networks import QNetwork, use_bf16
-    from atari_dqn.scores import comparison_lines
+    from atari_dqn.scores import comparison, comparison_lines
 
     path: Path = args.run
     tensors, config, num_actions = _load_weights(path)
     normalize_game(config.game)  # a model of a game this ale-py does not ship: one line, not a crash
-    out_path = path / "eval.json" if path.is_dir() else path.with_suffix(".eval.json")
     device = _device(args.device)
     network = QNetwork(num_actions, config.history_frames, bf16=use_bf16(config.precision, device))
     try:
@@ -220,6 +238,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     network.to(device)
     episodes = args.episodes or config.eval_episodes
     epsilon = config.eval_epsilon if args.epsilon is None else args.epsilon
+    out_path = eval_path(path, args.protocol or config.protocol, epsilon, episodes, args.seed)
     result = evaluate(network, config, episodes=episodes, epsilon=epsilon, seed=args.seed,
                       protocol=args.protocol, device=device)
     name = display_name(config.game)
@@ -230,7 +249,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     for line in comparison_lines(result.mean, config.game):
         print(line)
     try:
-        out_path.write_text(json.dumps(result.to_dict(), indent=2) + "\n")
+        out_path.write_text(json.dumps({**result.to_dict(), "comparison": comparison(result.mean, config.game)},
+                                       indent=2) + "\n")
     except OSError as e:
         raise UserError(f"cannot write {out_path}: {e.strerror}") from None
     print(f"wrote {out_path}")
@@ -278,10 +298,15 @@ COMMANDS = {"train": cmd_train, "eval": cmd_eval, "games": cmd_games, "bench": c
 def main(argv: list[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
-        return COMMANDS[args.command](args)
+        code = COMMANDS[args.command](args)
+        sys.stdout.flush()  # inside the try: a reader that left (`| head`) ends quietly below
+        return code
     except UserError as e:
         print(f"atari-dqn: error: {e}", file=sys.stderr)
         return EXIT_USAGE
+    except BrokenPipeError:  # `atari-dqn games | head`: the reader left; end quietly, as Unix tools do
+        _silence_stdout()
+        return 128 + 13  # what a shell reports for a process ended by SIGPIPE
     except OSError as e:  # a full disk or an unwritable file anywhere else: still one line
         where = f" ({e.filename})" if e.filename else ""
         print(f"atari-dqn: error: {e.strerror or e}{where}", file=sys.stderr)
@@ -289,6 +314,17 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("atari-dqn: interrupted", file=sys.stderr)
         return 130
+
+
+def _silence_stdout() -> None:
+    """Point stdout at /dev/null so that Python's final flush of the dead pipe cannot complain."""
+    import os
+
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):
+        pass
 
 
 if __name__ == "__main__":

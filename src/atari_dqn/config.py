@@ -18,6 +18,9 @@ from pathlib import Path
 from typing import Any
 
 from atari_dqn.errors import UserError
+from atari_dqn.replay import min_slots_per_stream
+
+MAX_FRAMES = 10**12  # a bound on training lengths: 5,000 times the paper's 200M frames
 
 
 def _f(default: Any, help: str, *, min: float | None = None, max: float | None = None,
@@ -35,12 +38,14 @@ class Config:
     preset: str = _f("nature", "the preset these settings started from", choices=("nature", "report"))
     seed: int = _f(0, "seed of every random number generator of the run", min=0, max=2**31 - 1)
     num_envs: int = _f(4, "K, environments stepped together (one replay stream each)", min=1, max=256)
-    total_frames: int = _f(50_000_000, "training length in emulator frames", min=1)
+    total_frames: int = _f(200_000_000, "training length in emulator frames (Nature: 50M agent steps = 200M frames)",
+                           min=1, max=MAX_FRAMES)
 
     # The Atari preprocessing (done by ale-py's C++ vector env).
     action_repeat_frames: int = _f(4, "frames each action is repeated for (max over the last two)", min=1, max=16)
     history_frames: int = _f(4, "frames stacked into one state", min=1, max=16)
     noop_max_steps: int = _f(30, "at most this many no-op actions at the start of an episode", min=0, max=1000)
+    fire_reset: bool = _f(False, "press FIRE at every reset in games that have it (the paper's agent pressed it itself)")
     max_episode_frames: int = _f(108_000, "training episodes are truncated (not terminated) after this many frames", min=1)
     clip_rewards: bool = _f(True, "clip rewards to [-1, 1] for learning (scores are always raw)")
 
@@ -61,9 +66,11 @@ class Config:
 
     # Exploration.
     epsilon_schedule: str = _f("linear", "shape of the epsilon decay", choices=("linear", "exponential"))
-    epsilon_start: float = _f(1.0, "epsilon at frame 0", min=0.0, max=1.0)
+    epsilon_start: float = _f(1.0, "epsilon when learning starts (before it, a uniform random policy fills the memory)",
+                              min=0.0, max=1.0)
     epsilon_end: float = _f(0.1, "epsilon after the decay", min=0.0, max=1.0)
-    epsilon_decay_frames: int = _f(1_000_000, "frames over which epsilon goes from start to end", min=1)
+    epsilon_decay_after_replay_start_steps: int = _f(
+        1_000_000, "agent steps, counted from the replay start, over which epsilon goes from start to end", min=1)
 
     # Evaluation.
     eval_episodes: int = _f(30, "episodes of `atari-dqn eval` unless --episodes says otherwise", min=1, max=100_000)
@@ -90,8 +97,10 @@ class Config:
                             f"replay_capacity_steps ({self.replay_capacity_steps})")
         if self.batch_size > self.replay_start_steps:
             raise UserError(f"batch_size ({self.batch_size}) must not exceed replay_start_steps ({self.replay_start_steps})")
-        if self.replay_capacity_steps // self.num_envs < self.history_frames + 2:
-            raise UserError("replay_capacity_steps is too small for num_envs streams")
+        need = min_slots_per_stream(self.history_frames, n_step=1)
+        if self.replay_capacity_steps // self.num_envs < need:
+            raise UserError(f"replay_capacity_steps ({self.replay_capacity_steps:,}) is too small for "
+                            f"{self.num_envs} env streams: each needs at least {need} slots")
 
     @property
     def target_update_period_updates(self) -> int:
@@ -122,6 +131,7 @@ PRESETS: dict[str, dict[str, Any]] = {
 FIELDS: dict[str, dataclasses.Field] = {f.name: f for f in dataclasses.fields(Config)}
 
 _SUFFIXES = {"": 1, "k": 10**3, "m": 10**6, "g": 10**9, "b": 10**9}
+MAX_COUNT = 10**18  # parse_count refuses anything larger: no setting counts that far
 
 
 def parse_count(text: str) -> int:
@@ -131,6 +141,8 @@ def parse_count(text: str) -> int:
     if not m:
         raise ValueError(f"not a count: {text!r}")
     value = decimal.Decimal(m.group(1)) * _SUFFIXES[m.group(2)]
+    if abs(value) > MAX_COUNT:
+        raise ValueError(f"too large: {text!r} (at most 1e18)")
     if value != value.to_integral_value():
         raise ValueError(f"not a whole number: {text!r}")
     return int(value)
@@ -151,8 +163,9 @@ def _parse_value(f: dataclasses.Field, text: str) -> Any:
         if kind == "float":
             return float(text)
         return text.strip()
-    except ValueError:
-        raise UserError(f"--set {f.name}: {text!r} is not a valid {kind}") from None
+    except ValueError as e:
+        what = "is too large" if str(e).startswith("too large") else f"is not a valid {kind}"
+        raise UserError(f"--set {f.name}: {text!r} {what}") from None
 
 
 def _check_value(f: dataclasses.Field, value: Any) -> None:

@@ -11,7 +11,8 @@ ended it, with a seed derived from (run seed, env, episode number): an episode i
 determined by its seed and its actions, which is what makes an exact resume possible.
 
 ale-py does the Atari preprocessing in C++: action repeat with a max over the last two frames,
-84x84 grayscale, the 4-frame stack and up to 30 no-op actions at the start of an episode. It is
+84x84 grayscale, the 4-frame stack and 0 to 29 no-op actions at the start of an episode (no FIRE
+press at reset unless `fire_reset`: the paper's agent pressed FIRE itself). It is
 asked for raw rewards and for no life-loss signal: the training loop clips rewards itself and
 reads life losses from `info["lives"]`, so the scores it logs are the real game scores.
 """
@@ -71,7 +72,7 @@ class AtariEnv:
 
     def __init__(self, game: str, num_envs: int, *, protocol: EvalProtocol, max_episode_frames: int,
                  noop_max_steps: int = 30, action_repeat_frames: int = 4, history_frames: int = 4,
-                 num_threads: int = 0) -> None:
+                 fire_reset: bool = False, num_threads: int = 0) -> None:
         from ale_py.vector_env import AtariVectorEnv
 
         self._env = AtariVectorEnv(
@@ -81,7 +82,7 @@ class AtariEnv:
             max_num_frames_per_episode=max_episode_frames,
             frameskip=action_repeat_frames, stack_num=history_frames, noop_max=noop_max_steps,
             episodic_life=False, life_loss_info=False, reward_clipping=False,
-            autoreset_mode="NextStep")
+            use_fire_reset=fire_reset, autoreset_mode="NextStep")
         self.num_envs = num_envs
         self.num_actions = int(self._env.single_action_space.n)
 
@@ -103,9 +104,16 @@ class AtariEnv:
         self._env.close()
 
 
-def episode_seeds(run_seed: int, envs: np.ndarray, episodes: np.ndarray) -> np.ndarray:
-    """The seed of episode `episodes[i]` of env `envs[i]`: a hash of (run seed, env, episode)."""
-    return np.array([np.random.SeedSequence([run_seed, int(k), int(e)]).generate_state(1)[0] & 0x7FFFFFFF
+# Episode seeds live in two disjoint ranges, so no evaluation episode ever replays the start of a
+# training episode: training in [1, 2**30), evaluation in [2**30, 2**31). (ale-py ignores seed 0.)
+_SEED_RANGES = {"train": (1, 2**30 - 1), "eval": (2**30, 2**30)}
+
+
+def episode_seeds(run_seed: int, envs: np.ndarray, episodes: np.ndarray, purpose: str = "train") -> np.ndarray:
+    """The seed of episode `episodes[i]` of env `envs[i]`: a hash of (run seed, env, episode), in the
+    range of `purpose` ("train" or "eval")."""
+    low, size = _SEED_RANGES[purpose]
+    return np.array([low + int(np.random.SeedSequence([run_seed, int(k), int(e)]).generate_state(1)[0]) % size
                      for k, e in zip(envs, episodes)], dtype=np.int64)
 
 
@@ -120,7 +128,7 @@ def make_env(config: Config, num_envs: int, *, evaluation: bool = False, protoco
     return AtariEnv(config.game, num_envs, protocol=proto,
                     max_episode_frames=proto.eval_max_episode_frames if evaluation else config.max_episode_frames,
                     noop_max_steps=config.noop_max_steps, action_repeat_frames=config.action_repeat_frames,
-                    history_frames=config.history_frames)
+                    history_frames=config.history_frames, fire_reset=config.fire_reset)
 
 
 def restore_episodes(env: VectorEnv, seeds: np.ndarray, action_log: np.ndarray, lengths: np.ndarray

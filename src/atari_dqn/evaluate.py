@@ -58,7 +58,7 @@ def evaluate(network: QNetwork, config: Config, *, episodes: int, epsilon: float
     was_training = network.training
     network.eval()
     try:
-        obs, _ = env.reset(episode_seeds(seed, np.arange(num_envs), done_count))
+        obs, _ = env.reset(episode_seeds(seed, np.arange(num_envs), done_count, "eval"))
         while (done_count < quotas).any():
             actions = epsilon_greedy(network, obs, epsilon, rng, device)
             obs, reward, terminated, truncated, _ = env.step(actions)
@@ -74,7 +74,7 @@ def evaluate(network: QNetwork, config: Config, *, episodes: int, epsilon: float
                     done_count[k] += 1
                 score[envs] = 0.0
                 length[envs] = 0
-                obs, _ = env.reset(episode_seeds(seed, envs, done_count[envs]), mask=ended)
+                obs, _ = env.reset(episode_seeds(seed, envs, done_count[envs], "eval"), mask=ended)
     finally:
         env.close()
         network.train(was_training)

@@ -49,9 +49,28 @@ def normalize_game(name: str) -> str:
     ids_by_key = _ids_by_key()
     if key in ids_by_key:
         return ids_by_key[key]
-    closest = [ids_by_key[k] for k in difflib.get_close_matches(key, ids_by_key, n=3)]
+    closest = [_respell(name, ids_by_key[k]) for k in difflib.get_close_matches(key, ids_by_key, n=3)]
     hint = f"closest: {', '.join(closest)}" if closest else "no close match"
     raise UserError(f"unknown game {name!r}; {hint} (run 'atari-dqn games' for the full list)")
+
+
+def _respell(typed: str, rom_id: str) -> str:
+    """`rom_id` spelt the way the user spelt `typed`: 'DemonAtack' -> 'DemonAttack',
+    'demon_atack' and 'demonatack' -> 'demon_attack', 'ALE/DemonAtack-v5' ->
+    'ALE/DemonAttack-v5', 'DemonAtackNoFrameskip-v4' -> 'DemonAttackNoFrameskip-v4'."""
+    text = typed.strip()
+    prefix = text[:4] if _PREFIX.match(text) else ""
+    core = text[len(prefix):]
+    version = _VERSION.search(core)
+    suffix = version.group(0) if version else ""
+    core = core[:len(core) - len(suffix)]
+    for variant in _VARIANTS:
+        if core.lower().endswith(variant):
+            suffix = core[len(core) - len(variant):] + suffix
+            core = core[:len(core) - len(variant)]
+            break
+    name = display_name(rom_id) if any(c.isupper() for c in core) else rom_id
+    return f"{prefix}{name}{suffix}"
 
 
 def display_name(rom_id: str) -> str:

@@ -1,16 +1,27 @@
-"""Training progress: a tqdm bar on a terminal, a plain line every so often elsewhere."""
+"""Training progress: a tqdm bar on a terminal, a plain line every so often elsewhere.
+
+The time left is estimated phase by phase. The random warm-up that fills the replay memory runs
+several times faster than learning, so a single frames-per-second figure taken from it would
+promise a run of days in hours. Until learning has run for a while, the learning phase is priced
+from `learn_seconds_per_frame` (what the updates and greedy actions add to each frame, timed by
+the trainer on throwaway copies of its networks) on top of the env's measured cost per frame;
+after that, from the rate measured since learning started.
+"""
 
 from __future__ import annotations
 
 import sys
 import time
+from collections.abc import Callable
 from typing import TextIO
 
 
 def _duration(seconds: float) -> str:
     seconds = int(max(0, seconds))
-    h, rem = divmod(seconds, 3600)
-    return f"{h}:{rem // 60:02d}:{rem % 60:02d}"
+    days, rem = divmod(seconds, 86400)
+    h, rem = divmod(rem, 3600)
+    clock = f"{h}:{rem // 60:02d}:{rem % 60:02d}"
+    return f"{days}d {clock}" if days else clock
 
 
 class Progress:
@@ -19,43 +30,71 @@ class Progress:
     `update` is cheap enough to call every loop iteration: it only draws every `interval_s`.
     """
 
-    def __init__(self, total_frames: int, start_frames: int = 0, *, stream: TextIO | None = None,
-                 tty: bool | None = None, plain_interval_s: float = 30.0) -> None:
+    def __init__(self, total_frames: int, start_frames: int = 0, *, learn_start_frames: int = 0,
+                 learn_seconds_per_frame: float | None = None, stream: TextIO | None = None,
+                 tty: bool | None = None, plain_interval_s: float = 30.0,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         self.stream = stream or sys.stderr
         self.tty = self.stream.isatty() if tty is None else tty
         self.total = total_frames
+        self.learn_start = learn_start_frames
+        self.learn_cost = learn_seconds_per_frame
         self.interval_s = 0.5 if self.tty else plain_interval_s
-        self._last = time.monotonic()
+        self.clock = clock
+        self._last = clock()
         self._last_frames = start_frames
-        self._rate: float | None = None
+        self._rate: float | None = None  # smoothed recent frames/s
+        self._random_rate: float | None = None  # frames/s of the random warm-up
+        self._learn_since: tuple[float, int] | None = None  # (time, frames) when learning was first seen
+        self._printed = False
         self._bar = None
         if self.tty:
             from tqdm import tqdm
 
             self._bar = tqdm(total=total_frames, initial=start_frames, unit="frame", unit_scale=True,
-                             dynamic_ncols=True, file=self.stream, smoothing=0.05)
+                             dynamic_ncols=True, file=self.stream, smoothing=0.05,
+                             bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}, {rate_fmt}{postfix}]")
             self._shown = start_frames
 
+    def seconds_left(self, frames: int, now: float) -> float | None:
+        """The estimated time to `total_frames`, or None while nothing has been measured."""
+        learning_rate = None
+        if self._learn_since is not None and now - self._learn_since[0] >= 30.0:
+            start_time, start_frames = self._learn_since
+            learning_rate = (frames - start_frames) / max(now - start_time, 1e-9)
+        if learning_rate is None and self._random_rate and self.learn_cost is not None:
+            learning_rate = 1.0 / (1.0 / self._random_rate + self.learn_cost)
+        if learning_rate is None:
+            learning_rate = self._rate
+        if not learning_rate or learning_rate <= 0:
+            return None
+        random_left = max(0, self.learn_start - frames)
+        random_rate = self._random_rate or learning_rate
+        return random_left / random_rate + (self.total - max(frames, self.learn_start)) / learning_rate
+
     def update(self, frames: int, score: float | None, epsilon: float, force: bool = False) -> None:
-        now = time.monotonic()
+        now = self.clock()
         if not force and now - self._last < self.interval_s:
             return
-        if force and not self.tty and frames == self._last_frames and self._rate is not None:
+        if force and not self.tty and frames == self._last_frames and self._printed:
             return  # that line was just printed
+        recent = (frames - self._last_frames) / max(now - self._last, 1e-9)
+        self._rate = recent if self._rate is None else 0.5 * self._rate + 0.5 * recent
+        if frames <= self.learn_start:
+            self._random_rate = self._rate
+        elif self._learn_since is None:
+            self._learn_since = (now, frames)
+        self._last, self._last_frames = now, frames
+        left = self.seconds_left(frames, now)
+        left_text = "?" if left is None else _duration(left)
         score_text = "-" if score is None else f"{score:.1f}"
         if self._bar is not None:
             self._bar.update(frames - self._shown)
             self._shown = frames
-            self._bar.set_postfix_str(f"score {score_text}  eps {epsilon:.3f}", refresh=True)
-            self._last = now
+            self._bar.set_postfix_str(f"left {left_text}  score {score_text}  eps {epsilon:.3f}", refresh=True)
             return
-        recent = (frames - self._last_frames) / max(now - self._last, 1e-9)
-        # A smoothed recent rate: the random warm-up runs several times faster than learning.
-        rate = recent if self._rate is None else 0.5 * self._rate + 0.5 * recent
-        self._rate, self._last, self._last_frames = rate, now, frames
-        left = (self.total - frames) / rate if rate > 0 else float("inf")
-        left_text = _duration(left) if left != float("inf") else "?"
-        print(f"frames {frames:,}/{self.total:,} ({100 * frames / self.total:.1f}%)  {rate:,.0f} frames/s  "
+        self._printed = True
+        print(f"frames {frames:,}/{self.total:,} ({100 * frames / self.total:.1f}%)  {self._rate:,.0f} frames/s  "
               f"left {left_text}  score {score_text}  eps {epsilon:.3f}", file=self.stream, flush=True)
 
     def close(self) -> None:

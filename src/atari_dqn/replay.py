@@ -39,13 +39,18 @@ class Batch:
     slots: np.ndarray  # (B,) int64
 
 
+def min_slots_per_stream(history: int, n_step: int = 1) -> int:
+    """The fewest slots a stream needs: one whole stack, an n-step window after it, and the frame being written."""
+    return history + n_step + 1
+
+
 class ReplayMemory:
     """Frame-once circular replay memory over K environment streams."""
 
     def __init__(self, capacity_steps: int, num_streams: int, frame_shape: tuple[int, int] = (84, 84),
                  history: int = 4, gamma: float = 0.99, n_step: int = 1, seed: int = 0) -> None:
         self.slots_per_stream = capacity_steps // num_streams
-        if self.slots_per_stream < history + n_step + 1:
+        if self.slots_per_stream < min_slots_per_stream(history, n_step):
             raise ValueError("replay capacity too small for the number of streams")
         self.num_streams = num_streams
         self.history = history

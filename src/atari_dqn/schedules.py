@@ -1,31 +1,51 @@
-"""Exploration schedules: epsilon as a function of the frame count."""
+"""Exploration schedules: epsilon as a function of the agent-step count.
+
+Nature DQN (and DeepMind's released code): a uniform random policy (epsilon 1) fills the replay
+memory for `replay_start_steps` agent steps; from there epsilon falls linearly from 1.0 to 0.1
+over 1,000,000 agent steps (4M emulator frames), then stays at 0.1. The shapes below take the
+agent steps counted from the replay start.
+"""
 
 from __future__ import annotations
 
 import math
 
+from atari_dqn.config import Config
 
-def linear_epsilon(frames: int, start: float, end: float, decay_frames: int) -> float:
-    """Nature DQN: linear from `start` at frame 0 to `end` at `decay_frames`, then fixed."""
-    fraction = min(1.0, frames / decay_frames)
+
+def linear_epsilon(steps: int, start: float, end: float, decay_steps: int) -> float:
+    """Nature DQN: linear from `start` at step 0 to `end` at `decay_steps`, then fixed."""
+    fraction = min(1.0, max(0, steps) / decay_steps)
     return (1.0 - fraction) * start + fraction * end
 
 
-def exponential_epsilon(frames: int, start: float, end: float, decay_frames: int) -> float:
-    """The DemonAttack report: geometric decay from `start` to `end`, reached at `decay_frames`.
+def exponential_epsilon(steps: int, start: float, end: float, decay_steps: int) -> float:
+    """The DemonAttack report: geometric decay from `start` to `end`, reached at `decay_steps`.
 
     A geometric curve cannot reach 0, so with `start` or `end` at 0 it falls back to linear.
     """
-    if frames >= decay_frames:
+    if steps >= decay_steps:
         return end
     if start <= 0.0 or end <= 0.0:
-        return linear_epsilon(frames, start, end, decay_frames)
-    return start * math.exp(math.log(end / start) * frames / decay_frames)
+        return linear_epsilon(steps, start, end, decay_steps)
+    return start * math.exp(math.log(end / start) * max(0, steps) / decay_steps)
 
 
 SCHEDULES = {"linear": linear_epsilon, "exponential": exponential_epsilon}
 
 
-def epsilon_at(frames: int, schedule: str, start: float, end: float, decay_frames: int) -> float:
-    """Epsilon after `frames` emulator frames under the named schedule."""
-    return SCHEDULES[schedule](frames, start, end, decay_frames)
+def epsilon_at(steps: int, schedule: str, start: float, end: float, decay_steps: int) -> float:
+    """Epsilon `steps` agent steps into the decay, under the named schedule."""
+    return SCHEDULES[schedule](steps, start, end, decay_steps)
+
+
+def training_epsilon(config: Config, steps: int) -> float:
+    """Epsilon of the behaviour policy after `steps` agent steps of training (summed over the envs).
+
+    1.0 until the replay start (the uniform random policy that fills the memory), then the
+    configured decay over `epsilon_decay_after_replay_start_steps` agent steps.
+    """
+    if steps < config.replay_start_steps:
+        return 1.0
+    return epsilon_at(steps - config.replay_start_steps, config.epsilon_schedule, config.epsilon_start,
+                      config.epsilon_end, config.epsilon_decay_after_replay_start_steps)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 from dataclasses import dataclass
 from functools import cache
+from typing import Any
 from importlib import resources
 
 from atari_dqn.games import display_name
@@ -68,18 +69,43 @@ def _num(value: float) -> str:
     return f"{value:.10g}"
 
 
-def comparison_lines(mean_score: float, rom_id: str) -> list[str]:
-    """Human-readable lines comparing a mean evaluation score with the published ones for the game."""
+NATURE_DQN = "Nature DQN (Mnih et al. 2015, 200M frames)"
+SOURCE = "src/atari_dqn/data/atari_scores.csv (see data/SOURCES.md)"
+
+
+def comparison(mean_score: float, rom_id: str) -> dict[str, Any] | None:
+    """A mean evaluation score beside the published ones for the game; None for a game the table lacks.
+
+    This is what `atari-dqn eval` prints and writes to its JSON file.
+    """
     ref = reference_scores(rom_id)
     if ref is None:
+        return None
+    return {
+        "game": ref.game,
+        "mean_score": mean_score,
+        "random": ref.random,
+        "human": ref.human,
+        "baselines": BASELINES,
+        "nature_dqn": {"label": NATURE_DQN, "mean": ref.dqn_nature_mean, "std": ref.dqn_nature_std},
+        "human_normalized_percent": human_normalized(mean_score, ref),
+        "source": SOURCE,
+    }
+
+
+def comparison_lines(mean_score: float, rom_id: str) -> list[str]:
+    """Human-readable lines comparing a mean evaluation score with the published ones for the game."""
+    c = comparison(mean_score, rom_id)
+    if c is None:
         return [f"no reference scores for {rom_id}"]
-    if ref.dqn_nature_mean is None or ref.dqn_nature_std is None:
-        nature = "Nature DQN (Mnih et al. 2015): not reported"
+    dqn = c["nature_dqn"]
+    if dqn["mean"] is None or dqn["std"] is None:
+        nature = f"{NATURE_DQN}: not reported"
     else:
-        nature = f"Nature DQN (Mnih et al. 2015): {_num(ref.dqn_nature_mean)} ± {_num(ref.dqn_nature_std)}"
+        nature = f"{NATURE_DQN}: {_num(dqn['mean'])} ± {_num(dqn['std'])}"
     return [
-        f"{ref.game}: mean score {mean_score:.1f}",
-        f"random {_num(ref.random)}, human {_num(ref.human)} ({BASELINES})",
+        f"{c['game']}: mean score {mean_score:.1f}",
+        f"random {_num(c['random'])}, human {_num(c['human'])} ({BASELINES})",
         nature,
-        f"human-normalized: {human_normalized(mean_score, ref):.1f}% ({BASELINES})",
+        f"human-normalized: {c['human_normalized_percent']:.1f}% ({BASELINES})",
     ]

@@ -8,6 +8,7 @@ updates are due so that there is one update per
 
 from __future__ import annotations
 
+import copy
 import json
 import random
 import shutil
@@ -29,8 +30,8 @@ from atari_dqn.errors import UserError
 from atari_dqn.evaluate import evaluate
 from atari_dqn.metrics import MetricsWriter
 from atari_dqn.progress import Progress
-from atari_dqn.replay import ReplayMemory
-from atari_dqn.schedules import epsilon_at
+from atari_dqn.replay import Batch, ReplayMemory
+from atari_dqn.schedules import training_epsilon
 
 MODEL_NAME = "model.safetensors"
 
@@ -139,10 +140,8 @@ class Trainer:
         return self.counters.steps * self.config.action_repeat_frames
 
     def epsilon(self) -> float:
-        c = self.config
-        if self.counters.steps < c.replay_start_steps:
-            return 1.0  # the uniform random policy that fills the memory before learning
-        return epsilon_at(self.frames, c.epsilon_schedule, c.epsilon_start, c.epsilon_end, c.epsilon_decay_frames)
+        """The behaviour policy's epsilon now (1 during the replay start, then the decay in agent steps)."""
+        return training_epsilon(self.config, self.counters.steps)
 
     # ----------------------------------------------------------------- the loop
     def _start_episodes(self) -> None:
@@ -164,7 +163,12 @@ class Trainer:
         stop_steps = total_steps if until_steps is None else min(until_steps, total_steps)
         all_envs = np.arange(self.num_envs)
         obs, lives, score, length, action_log = self.obs, self.lives, self.score, self.length, self.action_log
-        progress = Progress(c.total_frames, self.frames) if self.show_progress else None
+        progress = None
+        if self.show_progress:
+            learn_start_frames = n.learn_start_steps * c.action_repeat_frames
+            progress = Progress(c.total_frames, self.frames, learn_start_frames=learn_start_frames,
+                                learn_seconds_per_frame=self.learning_seconds_per_frame()
+                                if self.frames < learn_start_frames else None)
         next_log = (n.steps // c.log_period_steps + 1) * c.log_period_steps
         next_eval = self._next_multiple(c.eval_period_frames)
         next_checkpoint = self._next_multiple(c.checkpoint_period_frames)
@@ -271,6 +275,31 @@ class Trainer:
         self.env.close()
 
     # ----------------------------------------------------------------- helpers
+    def learning_seconds_per_frame(self, updates: int = 8) -> float:
+        """What learning adds to each frame once it starts (the updates due, and greedy actions), timed
+        on throwaway copies of the networks with a synthetic minibatch: nothing of the run changes."""
+        c, k = self.config, self.num_envs
+        agent = copy.deepcopy(self.agent)
+        rng = np.random.default_rng(0)
+        shape = (c.batch_size, c.history_frames, *self.replay.frames.shape[2:])
+        batch = Batch(states=rng.integers(0, 256, shape, dtype=np.uint8),
+                      actions=rng.integers(0, agent.num_actions, c.batch_size),
+                      returns=np.zeros(c.batch_size, np.float32), discounts=np.full(c.batch_size, c.gamma, np.float32),
+                      next_states=rng.integers(0, 256, shape, dtype=np.uint8),
+                      streams=np.zeros(c.batch_size, np.int64), slots=np.zeros(c.batch_size, np.int64))
+        observations = rng.integers(0, 256, (k, *shape[1:]), dtype=np.uint8)
+        agent.learn(batch)  # warm-up
+        start = time.perf_counter()
+        for _ in range(updates):
+            loss, _ = agent.learn(batch)
+        loss.item()
+        update_s = (time.perf_counter() - start) / updates
+        start = time.perf_counter()
+        for _ in range(updates):
+            agent.act(observations, 0.0)
+        act_s = (time.perf_counter() - start) / updates
+        frames_per_vector_step = k * c.action_repeat_frames
+        return (act_s + update_s * k / c.update_period_steps) / frames_per_vector_step
     def _next_multiple(self, period: int) -> int:
         return 0 if period == 0 else (self.frames // period + 1) * period
 
