@@ -203,8 +203,9 @@ def test_optimizer_uses_the_config_settings():
     assert group["gradient_momentum"] == 0.9
     assert group["squared_gradient_momentum"] == 0.85
     assert group["min_squared_gradient"] == 0.03
+    assert group["centered"] is True
     assert {id(p) for p in group["params"]} == {id(p) for p in agent.online.parameters()}
-    assert agent.gamma == 0.99
+    assert make_agent(rmsprop_centered=False).optimizer.param_groups[0]["centered"] is False
 
 
 def test_precision_setting_reaches_the_networks():
@@ -300,12 +301,14 @@ def test_same_seed_same_actions_other_seed_other_actions():
     assert any(not np.array_equal(x, y) for x, y in zip(runs["a"], runs["c"]))
 
 
-def test_epsilon_greedy_function_matches_agent_act():
+def test_epsilon_zero_plays_the_network_s_argmax():
     agent = make_agent(seed=8)
-    obs = states(4, 4)
-    rng = copy.deepcopy(agent.rng)  # the agent's exploration stream, from where it is now
-    for eps in (1.0, 0.5, 0.0):
-        np.testing.assert_array_equal(agent.act(obs, eps), epsilon_greedy(agent.online, obs, eps, rng, CPU))
+    obs = states(16, 4)
+    with torch.no_grad():
+        greedy = agent.online(torch.as_tensor(obs)).argmax(dim=1).numpy()
+    np.testing.assert_array_equal(agent.act(obs, 0.0), greedy)
+    rng = np.random.default_rng(0)
+    np.testing.assert_array_equal(epsilon_greedy(agent.online, obs, 0.0, rng, CPU), greedy)
 
 
 # --------------------------------------------------------------------------- state

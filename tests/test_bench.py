@@ -2,6 +2,8 @@
 
 import json
 
+import pytest
+
 from atari_dqn.cli import main
 
 KEYS = ("env_steps_per_s", "updates_per_s", "train_steps_per_s", "replay_bytes_per_transition",
@@ -19,6 +21,11 @@ def test_bench_reports_every_part_and_the_whole(capsys):
     assert 84 * 84 <= report["replay_bytes_per_transition"] <= 7_200
     predicted = 1 / (1 / report["env_steps_per_s"] + 1 / (4 * report["updates_per_s"]))
     assert abs(report["predicted_train_steps_per_s"] - predicted) < 1e-6 * predicted
+    assert report["loop_efficiency"] == pytest.approx(report["train_steps_per_s"]
+                                                      / report["predicted_train_steps_per_s"], rel=1e-3)
+    assert report["train_frames_per_s"] == pytest.approx(4 * report["train_steps_per_s"], rel=1e-6)
+    # The fp32 figure is there exactly when bf16 was measured, to compare the two in one run.
+    assert ("updates_per_s_fp32" in report) == (report["precision"] == "bf16")
     if report["precision"] == "bf16":
         assert report["updates_per_s_fp32"] > 0
 
@@ -29,3 +36,6 @@ def test_bench_text_report_is_one_aligned_line_per_number(capsys):
     names = [line.split()[0] for line in lines]
     for key in KEYS:
         assert key in names
+    assert len(names) == len(set(names)) and all(len(line.split()) == 2 for line in lines)
+    starts = {line.index(line.split()[1], len(line.split()[0])) for line in lines}
+    assert len(starts) == 1, "every value starts in the same column"

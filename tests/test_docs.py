@@ -24,3 +24,12 @@ def test_readme_opens_with_the_two_commands_and_ci_runs_the_test_one():
     readme = (ROOT / "README.md").read_text()
     assert "make train" in readme and "make test" in readme
     assert "make test" in (ROOT / ".ci" / "run").read_text()
+
+
+def test_the_docs_compare_with_the_paper_s_200m_frames():
+    """The paper's "50 million frames" are agent steps: no page calls the paper's length 50M frames."""
+    for page in ("README.md", "docs/deviations.md", "docs/settings.md"):
+        text = (ROOT / page).read_text()
+        assert "50M frames" not in text and "50M emulator frames" not in text, page
+    assert "200M frames" in (ROOT / "README.md").read_text()
+    assert "200M frames" in (ROOT / "docs" / "settings.md").read_text()

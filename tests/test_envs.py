@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from atari_dqn.config import make_config
-from atari_dqn.envs import PROTOCOLS, AtariEnv, make_env
+import atari_dqn.envs as envs
+from atari_dqn.envs import PROTOCOLS, AtariEnv, episode_seeds, make_env
 from atari_dqn.toy import CatchVectorEnv
 
 
@@ -51,7 +52,7 @@ def test_truncation_is_not_termination_and_next_step_resets():
         if truncated[0]:
             break
     assert truncated[0] and not terminated[0]
-    assert steps * 4 <= 400 + 8
+    assert steps == 100, "400 frames at 4 frames an agent step (the start's no-ops are not counted)"
     before = obs
     obs, reward, terminated, truncated, _ = env.step(np.zeros(1, dtype=np.int64))
     assert reward[0] == 0 and not terminated[0] and not truncated[0]
@@ -69,6 +70,48 @@ def test_same_seed_same_frames():
         assert np.array_equal(xa, xb)
     a.close()
     b.close()
+
+
+@pytest.mark.parametrize("protocol, evaluation, cap, sticky", [
+    ("nature", False, 108_000, 0.0), ("nature", True, 18_000, 0.0),
+    ("sticky", False, 108_000, 0.25), ("sticky", True, 108_000, 0.25),
+])
+def test_make_env_applies_the_protocol_and_its_episode_cap(monkeypatch, protocol, evaluation, cap, sticky):
+    seen = {}
+    monkeypatch.setattr(envs, "AtariEnv", lambda game, k, **kwargs: seen.update(kwargs, game=game, k=k))
+    make_env(make_config("nature", {"game": "pong", "protocol": protocol}), 3, evaluation=evaluation)
+    assert (seen["game"], seen["k"], seen["max_episode_frames"]) == ("pong", 3, cap)
+    assert seen["protocol"].repeat_action_probability == sticky
+    assert seen["fire_reset"] is False and seen["noop_max_steps"] == 30
+
+
+def test_fire_reset_setting_reaches_ale_py():
+    """Off (the paper): the start state is ale-py's with use_fire_reset=False; on, with FIRE pressed."""
+    from ale_py.vector_env import AtariVectorEnv
+
+    def raw_first_obs(fire):
+        env = AtariVectorEnv("breakout", 1, num_threads=1, use_fire_reset=fire)
+        firsts = [env.reset(seed=s)[0] for s in range(1, 9)]
+        env.close()
+        return firsts
+
+    for fire in (False, True):
+        ours = AtariEnv("breakout", 1, protocol=PROTOCOLS["nature"], max_episode_frames=108_000, fire_reset=fire)
+        mine = [ours.reset(seed=s)[0] for s in range(1, 9)]
+        ours.close()
+        assert all(np.array_equal(a, b) for a, b in zip(mine, raw_first_obs(fire)))
+    assert any(not np.array_equal(a, b) for a, b in zip(raw_first_obs(False), raw_first_obs(True)))
+
+
+def test_evaluation_seeds_never_coincide_with_training_seeds():
+    """Eval seed 0 must not replay the no-op starts of the training episodes of run seed 0."""
+    k, e = np.meshgrid(np.arange(8), np.arange(2_000))
+    train = episode_seeds(0, k.ravel(), e.ravel())
+    evaluation = episode_seeds(0, k.ravel(), e.ravel(), "eval")
+    assert set(train.tolist()).isdisjoint(evaluation.tolist())
+    assert train.min() >= 1 and train.max() < 2**30 <= evaluation.min() and evaluation.max() < 2**31
+    assert len(set(train.tolist())) > 0.99 * len(train)  # still a hash: episodes differ
+    np.testing.assert_array_equal(train, episode_seeds(0, k.ravel(), e.ravel()))  # and deterministic
 
 
 @pytest.mark.parametrize("evaluation", [False, True])

@@ -207,12 +207,18 @@ def test_bf16_network_matches_fp32_within_bfloat16_precision():
     fp32.load_state_dict(bf16.state_dict())
 
 
-def test_use_bf16_resolves_the_precision_setting():
-    cpu = torch.device("cpu")
+@pytest.mark.parametrize("native", [True, False])
+def test_use_bf16_resolves_the_precision_setting(monkeypatch, native):
+    """auto: bf16 on a CPU that computes it natively, fp32 on one that does not and on a GPU;
+    fp32 and bf16 are obeyed whatever the CPU."""
+    import atari_dqn.networks as networks
+
+    monkeypatch.setattr(networks, "cpu_has_bf16", lambda cpuinfo="/proc/cpuinfo": native)
+    cpu, cuda = torch.device("cpu"), torch.device("cuda")
+    assert use_bf16("auto", cpu) is native
+    assert use_bf16("auto", cuda) is False
     assert use_bf16("fp32", cpu) is False
     assert use_bf16("bf16", cpu) is True
-    assert use_bf16("auto", cpu) is cpu_has_bf16()
-    assert use_bf16("auto", torch.device("cuda")) is False  # auto means bf16 only on CPUs with native bf16
 
 
 @pytest.mark.parametrize("flags, expected", [

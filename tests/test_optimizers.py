@@ -255,15 +255,47 @@ def test_variance_estimate_is_never_negative_with_equal_momenta():
     assert torch.isfinite(p).all()
 
 
-def test_report_preset_settings_stay_finite_on_a_constant_gradient():
+def test_a_negative_variance_estimate_is_clamped_to_zero():
+    """With a fast mean and a slow mean square, g^2 overtakes g2 on a constant gradient: the step
+    is then lr * grad / sqrt(0 + c), never the NaN of a negative square root."""
+    p = torch.nn.Parameter(torch.zeros(1, dtype=torch.float64))
+    lr, c = 0.01, 0.01
+    opt = DeepMindRMSprop([p], lr=lr, gradient_momentum=0.5, squared_gradient_momentum=0.99,
+                          min_squared_gradient=c)
+    p.grad = torch.ones(1, dtype=torch.float64)
+    opt.step()  # g = 0.5, g2 = 0.01: g2 - g^2 = -0.24, clamped
+    assert p.item() == pytest.approx(-lr * 1.0 / (0.0 + c) ** 0.5, rel=1e-12)
+
+
+def plain_reference(w0, grads, lr, squared_gradient_momentum, min_squared_gradient):
+    """Plain (uncentered) RMSProp with the constant inside the root: w -= lr * grad / sqrt(g2 + c)."""
+    w = w0.clone()
+    g2 = torch.zeros_like(w)
+    out = []
+    for grad in grads:
+        g2 = squared_gradient_momentum * g2 + (1 - squared_gradient_momentum) * grad * grad
+        w = w - lr * grad / torch.sqrt(g2 + min_squared_gradient)
+        out.append(w.clone())
+    return out
+
+
+def test_report_preset_runs_plain_rmsprop_by_the_formula():
+    """The report preset's optimizer (uncentered, 0.99, 1e-8) follows the plain rule step by step."""
     from atari_dqn.config import make_config
 
     c = make_config("report")
-    p = torch.nn.Parameter(torch.zeros(3))
+    assert c.rmsprop_centered is False
+    p = torch.nn.Parameter(W0.clone())
     opt = DeepMindRMSprop([p], lr=c.learning_rate, gradient_momentum=c.rmsprop_gradient_momentum,
                           squared_gradient_momentum=c.rmsprop_squared_gradient_momentum,
-                          min_squared_gradient=c.rmsprop_min_squared_gradient)
-    for _ in range(12):
-        p.grad = torch.tensor([1.0, -0.5, 1e-3])
+                          min_squared_gradient=c.rmsprop_min_squared_gradient, centered=c.rmsprop_centered)
+    expected = plain_reference(W0, GRADS, c.learning_rate, c.rmsprop_squared_gradient_momentum,
+                               c.rmsprop_min_squared_gradient)
+    for grad, want in zip(GRADS, expected):
+        p.grad = grad.clone()
         opt.step()
-    assert torch.isfinite(p).all(), p
+        torch.testing.assert_close(p.detach(), want, rtol=1e-10, atol=1e-12)
+    # and it is not the centered rule
+    centered = reference(W0, GRADS, c.learning_rate, c.rmsprop_gradient_momentum,
+                         c.rmsprop_squared_gradient_momentum, c.rmsprop_min_squared_gradient)
+    assert not torch.allclose(p.detach(), centered[-1], rtol=1e-6, atol=0)

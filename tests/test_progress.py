@@ -2,6 +2,8 @@
 
 import io
 
+import pytest
+
 from atari_dqn.progress import Progress
 
 
@@ -34,3 +36,60 @@ def test_a_terminal_gets_a_tqdm_bar():
     progress.close()
     text = out.getvalue()
     assert "500/1" in text and "score 7.0" in text and "eps 0.300" in text and "\r" in text
+
+
+class FakeClock:
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def _left(line: str) -> str:
+    return line.split("left ")[1].split("  ")[0]
+
+
+def test_time_left_prices_the_learning_phase_not_the_fast_random_warm_up():
+    """200M frames: a 200K-frame random warm-up at 10,000 frames/s, then learning that adds 1 ms a
+    frame (1 / (1/10,000 + 0.001) = 909 frames/s). After 100K frames the time left is the rest of the
+    warm-up plus 199.8M frames at 909/s (2 days 13 hours), not 199.9M frames at 10,000/s (5.5 hours)."""
+    clock, out = FakeClock(), io.StringIO()
+    progress = Progress(200_000_000, learn_start_frames=200_000, learn_seconds_per_frame=0.001,
+                        stream=out, tty=False, plain_interval_s=0.0, clock=clock)
+    clock.now = 10.0
+    progress.update(100_000, None, 1.0)
+    expected = 100_000 / 10_000 + 199_800_000 / (1 / (1 / 10_000 + 0.001))
+    assert progress.seconds_left(100_000, clock.now) == pytest.approx(expected)
+    assert _left(out.getvalue().splitlines()[-1]) == "2d 13:03:10"
+
+
+def test_once_learning_has_run_a_while_its_measured_rate_takes_over():
+    clock, out = FakeClock(), io.StringIO()
+    progress = Progress(1_000_000, learn_start_frames=100_000, learn_seconds_per_frame=0.0001,
+                        stream=out, tty=False, plain_interval_s=0.0, clock=clock)
+    clock.now = 10.0
+    progress.update(100_000, None, 1.0)  # 10,000 frames/s while random
+    for second in range(11, 72):  # then 500 frames/s while learning
+        clock.now = float(second)
+        progress.update(100_000 + 500 * (second - 10), None, 0.9)
+    frames = 100_000 + 500 * 61
+    assert progress.seconds_left(frames, clock.now) == pytest.approx((1_000_000 - frames) / 500, rel=0.02)
+
+
+def test_without_a_prediction_the_recent_rate_is_used():
+    clock, out = FakeClock(), io.StringIO()
+    progress = Progress(10_000, stream=out, tty=False, plain_interval_s=0.0, clock=clock)
+    clock.now = 2.0
+    progress.update(2_000, None, 1.0)
+    assert _left(out.getvalue()) == "0:00:08"
+
+
+def test_a_terminal_bar_shows_the_same_time_left():
+    clock, out = FakeClock(), io.StringIO()
+    progress = Progress(200_000_000, learn_start_frames=200_000, learn_seconds_per_frame=0.001,
+                        stream=out, tty=True, clock=clock)
+    clock.now = 10.0
+    progress.update(100_000, None, 1.0, force=True)
+    progress.close()
+    assert "left 2d 13:03:10" in out.getvalue()

@@ -52,7 +52,7 @@ def run_episodes(env: CatchVectorEnv, policy, episodes: int, seed: int = 0) -> l
 
 def test_attributes_shapes_and_dtypes() -> None:
     env = CatchVectorEnv(3, balls_per_episode=4)
-    assert (env.num_envs, env.num_actions, env.frame_shape, env.best_return) == (3, 3, (84, 84), 4.0)
+    assert (env.num_envs, env.num_actions, env.best_return) == (3, 3, 4.0)
     obs, info = env.reset(0)
     assert obs.shape == (3, 4, 84, 84) and obs.dtype == np.uint8
     assert info["lives"].dtype == np.int32 and info["lives"].shape == (3,)
