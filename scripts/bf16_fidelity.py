@@ -10,7 +10,8 @@ fixed seed. On every state it runs the same weights in fp32 and under bf16 autoc
 - greedy actions that differ (what acting would do differently), on held-out and replay states;
 - the target network's max over next states: how often its argmax differs and by how much the
   maximum moves (what the TD target would see);
-- |dQ| against the action gap (best minus second-best fp32 value).
+- |dQ| against the action gap (best minus second-best fp32 value);
+- how much the TD error of the loss moves, against its own size.
 
 It needs no GPU and writes nothing but the optional JSON file.
 """
@@ -45,7 +46,7 @@ def pair(weights: dict[str, torch.Tensor], num_actions: int, history: int) -> tu
 
 
 def quantiles(x: np.ndarray) -> dict[str, float]:
-    return {"mean": float(x.mean()), "median": float(np.median(x)), "p90": float(np.quantile(x, 0.9)),
+    return {"min": float(x.min()), "mean": float(x.mean()), "median": float(np.median(x)), "p90": float(np.quantile(x, 0.9)),
             "p99": float(np.quantile(x, 0.99)), "max": float(x.max())}
 
 
@@ -76,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     state, replay_file, directory = load_run_checkpoint(args.run)
-    config = config_from_dict(state["config"])
+    config = config_from_dict(state["config"], older_versions=True)
     num_actions = int(state["num_actions"])
     if replay_file is None:
         sys.exit(f"{directory} holds no replay memory")
@@ -103,6 +104,17 @@ def main(argv: list[str] | None = None) -> int:
         "abs_max_fp32": quantiles(np.abs(t32.max(axis=1))),
         "abs_dmax": quantiles(dmax),
         "abs_dtarget_gamma_dmax": quantiles(config.gamma * dmax),
+    }
+    # The TD error the loss sees: all fp32, all bf16, and bf16 only for the online network's pass.
+    q32, q16 = forward(online32, batch.states), forward(online16, batch.states)
+    rows = np.arange(len(batch.actions))
+    y32 = batch.returns + batch.discounts * t32.max(axis=1)
+    y16 = batch.returns + batch.discounts * t16.max(axis=1)
+    td32 = y32 - q32[rows, batch.actions]
+    report["td_error"] = {
+        "abs_td_fp32": quantiles(np.abs(td32)),
+        "abs_change_all_bf16": quantiles(np.abs((y16 - q16[rows, batch.actions]) - td32)),
+        "abs_change_online_pass_bf16_target_fp32": quantiles(np.abs((y32 - q16[rows, batch.actions]) - td32)),
     }
     text = json.dumps(report, indent=2)
     print(text)

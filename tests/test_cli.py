@@ -366,6 +366,40 @@ def test_eval_model_with_unknown_setting_in_metadata(capsys, tmp_path):
     assert "warp_drive" in line
 
 
+def test_eval_writes_one_file_per_protocol_epsilon_episodes_and_seed_with_the_comparison(
+        monkeypatch, capsys, tmp_path):
+    from atari_dqn.checkpoint import save_model
+    from atari_dqn.evaluate import EvalResult
+    from atari_dqn.envs import PROTOCOLS
+    from atari_dqn.networks import QNetwork
+
+    def fake_evaluate(network, config, *, episodes, epsilon, seed, protocol=None, device=None):
+        proto = PROTOCOLS[protocol or config.protocol]
+        return EvalResult(game=config.game, protocol=proto.to_dict(), epsilon=epsilon, seed=seed,
+                          scores=[1000.0 + 100 * epsilon] * episodes, lengths_frames=[400] * episodes)
+
+    monkeypatch.setattr(atari_dqn.evaluate, "evaluate", fake_evaluate)
+    model = tmp_path / "demon.safetensors"
+    save_model(model, QNetwork(6), make_config(), 6)
+    assert main(["eval", str(model), "--episodes", "3", "--device", "cpu"]) == 0
+    assert main(["eval", str(model), "--episodes", "3", "--epsilon", "1", "--device", "cpu"]) == 0
+    assert main(["eval", str(model), "--episodes", "3", "--protocol", "sticky", "--device", "cpu"]) == 0
+    out = capsys.readouterr().out
+    assert "Nature DQN (Mnih et al. 2015, 200M frames): 9711 ± 2406" in out
+    files = sorted(p.name for p in tmp_path.glob("demon.eval-*.json"))
+    assert files == ["demon.eval-nature-eps0.05-3ep-seed0.json", "demon.eval-nature-eps1-3ep-seed0.json",
+                     "demon.eval-sticky-eps0.05-3ep-seed0.json"]
+    result = json.loads((tmp_path / files[0]).read_text())
+    assert result["mean"] == 1005.0 and result["epsilon"] == 0.05 and result["protocol"]["name"] == "nature"
+    comparison = result["comparison"]
+    assert comparison["random"] == 152.1 and comparison["human"] == 1971.0
+    assert comparison["nature_dqn"] == {"label": "Nature DQN (Mnih et al. 2015, 200M frames)",
+                                        "mean": 9711.0, "std": 2406.0}
+    assert comparison["human_normalized_percent"] == pytest.approx(100 * (1005 - 152.1) / (1971 - 152.1))
+    assert "atari_scores.csv" in comparison["source"]
+    assert json.loads((tmp_path / files[1]).read_text())["mean"] == 1100.0  # the first one was not overwritten
+
+
 def test_eval_model_whose_weights_do_not_fit(capsys, tmp_path):
     path = tmp_path / "model.safetensors"
     save_file({"weight": torch.zeros(2)}, str(path),

@@ -8,6 +8,7 @@ import pytest
 
 from atari_dqn.config import (
     FIELDS,
+    config_from_dict,
     PRESETS,
     Config,
     load_config,
@@ -488,3 +489,22 @@ def test_load_config_bad_value(tmp_path):
         load_config(path)
     assert "batch_size" in _one_line(error)
 
+
+
+def _saved_by_0_1() -> dict:
+    data = Config().to_dict()
+    del data["epsilon_decay_after_replay_start_steps"], data["fire_reset"]
+    return {**data, "epsilon_decay_frames": 1_000_000, "total_frames": 50_000_000}
+
+
+def test_a_model_saved_by_0_1_can_still_be_played():
+    config = config_from_dict(_saved_by_0_1(), older_versions=True)
+    assert config.fire_reset is True  # 0.1.0 pressed FIRE at every reset: its model is played the same way
+    assert config.epsilon_decay_after_replay_start_steps == 1_000_000 // 4 - 50_000
+    assert config.total_frames == 50_000_000
+
+
+def test_a_run_of_0_1_is_not_resumed_as_if_it_were_this_version_s():
+    with pytest.raises(UserError) as error:
+        config_from_dict(_saved_by_0_1())
+    assert "0.1.0" in _one_line(error)

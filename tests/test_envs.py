@@ -29,14 +29,16 @@ def test_atari_env_shapes_raw_rewards_and_lives():
     assert env.num_actions == 6
     assert info["lives"].shape == (2,)
     rewards, lives = [], [info["lives"].copy()]
-    previous = obs
+    previous, ended = obs, np.zeros(2, dtype=bool)
     for obs, reward, terminated, truncated, info in _random_steps(env, 600):
         assert reward.dtype == np.float32 and terminated.dtype == bool and truncated.dtype == bool
         rewards.append(reward)
         lives.append(info["lives"].copy())
-        # The env's own frame stack: the newest frame last, shifted by one each step.
-        assert np.array_equal(obs[:, :-1], previous[:, 1:])
-        previous = obs
+        # The env's own frame stack: the newest frame last, shifted by one each step (the step after
+        # an episode's end starts the next episode instead).
+        going_on = ~ended
+        assert np.array_equal(obs[going_on, :-1], previous[going_on, 1:])
+        previous, ended = obs, terminated | truncated
     rewards = np.concatenate(rewards)
     assert rewards.max() > 1.0, "rewards must be raw game scores, not clipped"
     assert (np.diff(np.stack(lives), axis=0) < 0).any(), "a random policy loses a life within 600 steps"

@@ -102,7 +102,7 @@ def load_model(path: Path) -> tuple[dict[str, torch.Tensor], Config, int]:
     if metadata.get("format") != MODEL_FORMAT:
         raise UserError(f"{path} is not an atari-dqn model file")
     try:
-        config = config_from_dict(json.loads(metadata["config"]))
+        config = config_from_dict(json.loads(metadata["config"]), older_versions=True)
         num_actions = int(metadata["num_actions"])
     except (KeyError, ValueError) as e:
         raise UserError(f"{path} has damaged metadata ({e})") from None

@@ -147,7 +147,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     except OSError as e:
         raise UserError(f"cannot create run directory {run_dir}: {e.strerror}") from None
     print(f"training {display_name(config.game)} ({config.preset} preset, {config.protocol} protocol) for "
-          f"{config.total_frames:,} frames on {device}, {config.num_envs} envs; run directory {run_dir}", flush=True)
+          f"{config.total_frames:,} frames ({config.total_frames // config.action_repeat_frames:,} agent steps) "
+          f"on {device}, {config.num_envs} envs; run directory {run_dir}", flush=True)
     return _train(Trainer(config, run_dir, device, progress=not args.no_progress), run_dir)
 
 
@@ -202,7 +203,8 @@ def _load_weights(path: Path):
         if complete_checkpoints(path):
             state, _, directory = load_run_checkpoint(path, warn=lambda m: print(m, file=sys.stderr))
             try:
-                return state["agent"]["online"], config_from_dict(state["config"]), int(state["num_actions"])
+                return (state["agent"]["online"], config_from_dict(state["config"], older_versions=True),
+                        int(state["num_actions"]))
             except (KeyError, TypeError, ValueError):
                 raise UserError(f"{directory} is not an atari-dqn training checkpoint") from None
         raise UserError(f"{path} holds neither {MODEL_NAME} nor a checkpoint")

@@ -227,10 +227,38 @@ def save_config(config: Config, path: Path) -> None:
     path.write_text(json.dumps(config.to_dict(), indent=2) + "\n")
 
 
-def config_from_dict(data: dict[str, Any]) -> Config:
-    """Rebuild a Config from its saved dict, refusing keys this version does not know."""
+def _from_version_0_1(data: dict[str, Any]) -> dict[str, Any] | None:
+    """A config saved by atari-dqn 0.1.0, read for what a saved model needs (playing it); None if not one.
+
+    0.1.0 decayed epsilon over `epsilon_decay_frames` counted from frame 0 and pressed FIRE at every
+    reset; its `total_frames` defaulted to 50M. Playing its model needs only the game, the protocol
+    and the evaluation settings, so the schedule is translated as closely as the new one allows.
+    """
+    if "epsilon_decay_frames" not in data or "epsilon_decay_after_replay_start_steps" in data:
+        return None
+    new = {k: v for k, v in data.items() if k != "epsilon_decay_frames"}
+    frames, repeat = data["epsilon_decay_frames"], data.get("action_repeat_frames", 4)
+    start = data.get("replay_start_steps", 50_000)
+    if isinstance(frames, int) and isinstance(repeat, int) and isinstance(start, int):
+        new["epsilon_decay_after_replay_start_steps"] = max(1, frames // max(repeat, 1) - start)
+    new.setdefault("fire_reset", True)
+    return new
+
+
+def config_from_dict(data: dict[str, Any], *, older_versions: bool = False) -> Config:
+    """Rebuild a Config from its saved dict, refusing keys this version does not know.
+
+    With `older_versions`, a config saved by atari-dqn 0.1.0 is translated (for playing its model;
+    a training run of 0.1.0 cannot be resumed by this version, since its schedule differs).
+    """
     if not isinstance(data, dict):
         raise UserError("the saved config is not a mapping")
+    old = _from_version_0_1(data)
+    if old is not None:
+        if not older_versions:
+            raise UserError("this run was made by atari-dqn 0.1.0, whose epsilon schedule and resets differ; "
+                            "its model can be evaluated and exported, but resume it with atari-dqn 0.1.0")
+        data = old
     for key in data:
         if key not in FIELDS:
             raise UserError(f"the saved config has a setting this version does not know: {key!r}")
