@@ -93,3 +93,19 @@ def test_a_terminal_bar_shows_the_same_time_left():
     progress.update(100_000, None, 1.0, force=True)
     progress.close()
     assert "left 2d 13:03:10" in out.getvalue()
+
+
+def test_the_first_line_after_the_warm_up_ended_between_two_lines_still_prices_learning():
+    """Lines every 30 s; the warm-up (10,000 frames/s) ends at 20 s; the line at 30 s must not
+    extrapolate the warm-up's rate to the whole run."""
+    clock, out = FakeClock(), io.StringIO()
+    progress = Progress(200_000_000, learn_start_frames=200_000, learn_seconds_per_frame=0.001,
+                        stream=out, tty=False, plain_interval_s=30.0, clock=clock)
+    for second in range(1, 31):
+        clock.now = float(second)
+        frames = 10_000 * second if second <= 20 else 200_000 + 909 * (second - 20)
+        progress.update(frames, None, 1.0)
+    (line,) = out.getvalue().splitlines()
+    left = progress.seconds_left(frames, clock.now)
+    assert left == pytest.approx((200_000_000 - frames) / (1 / (1 / 10_000 + 0.001)), rel=1e-6)
+    assert _left(line).startswith("2d ")

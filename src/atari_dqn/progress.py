@@ -41,11 +41,13 @@ class Progress:
         self.learn_cost = learn_seconds_per_frame
         self.interval_s = 0.5 if self.tty else plain_interval_s
         self.clock = clock
-        self._last = clock()
-        self._last_frames = start_frames
+        self._last = self._start_time = clock()
+        self._last_frames = self._start_frames = start_frames
         self._rate: float | None = None  # smoothed recent frames/s
         self._random_rate: float | None = None  # frames/s of the random warm-up
-        self._learn_since: tuple[float, int] | None = None  # (time, frames) when learning was first seen
+        self._learn_since: tuple[float, int] | None = None  # (time, frames) when learning started
+        if start_frames >= learn_start_frames:
+            self._learn_since = (self._start_time, start_frames)
         self._printed = False
         self._bar = None
         if self.tty:
@@ -74,16 +76,17 @@ class Progress:
 
     def update(self, frames: int, score: float | None, epsilon: float, force: bool = False) -> None:
         now = self.clock()
+        if self._learn_since is None and frames >= self.learn_start:  # once: the warm-up just ended
+            self._random_rate = (frames - self._start_frames) / max(now - self._start_time, 1e-9)
+            self._learn_since = (now, frames)
         if not force and now - self._last < self.interval_s:
             return
         if force and not self.tty and frames == self._last_frames and self._printed:
             return  # that line was just printed
         recent = (frames - self._last_frames) / max(now - self._last, 1e-9)
         self._rate = recent if self._rate is None else 0.5 * self._rate + 0.5 * recent
-        if frames <= self.learn_start:
+        if self._learn_since is None:
             self._random_rate = self._rate
-        elif self._learn_since is None:
-            self._learn_since = (now, frames)
         self._last, self._last_frames = now, frames
         left = self.seconds_left(frames, now)
         left_text = "?" if left is None else _duration(left)

@@ -288,7 +288,9 @@ class Trainer:
                       next_states=rng.integers(0, 256, shape, dtype=np.uint8),
                       streams=np.zeros(c.batch_size, np.int64), slots=np.zeros(c.batch_size, np.int64))
         observations = rng.integers(0, 256, (k, *shape[1:]), dtype=np.uint8)
-        agent.learn(batch)  # warm-up
+        for _ in range(3):  # warm-up: the first passes of each shape build their kernels
+            agent.learn(batch)
+            agent.act(observations, 0.0)
         start = time.perf_counter()
         for _ in range(updates):
             loss, _ = agent.learn(batch)
