@@ -4,6 +4,7 @@ Nothing here trains, evaluates or benchmarks: Trainer, evaluate and run_bench ar
 stand-ins that fail the test if reached, so a regression in an early check cannot start a run.
 """
 
+import io
 import json
 import os
 import subprocess
@@ -474,6 +475,19 @@ def test_games_lists_the_games(capsys):
 def _cli_env():
     src = str(Path(atari_dqn.__file__).resolve().parents[1])
     return {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [src, os.environ.get("PYTHONPATH")]))}
+
+
+class _ClosedPipe(io.StringIO):
+    """A stdout whose reader has gone: writes are buffered, the flush fails as a dead pipe does."""
+
+    def flush(self):
+        raise BrokenPipeError(32, "Broken pipe")
+
+
+def test_a_short_output_into_a_closed_pipe_ends_quietly_too(monkeypatch, capsys):
+    """Output smaller than the buffer reaches the pipe only at the flush: main flushes it itself."""
+    monkeypatch.setattr(sys, "stdout", _ClosedPipe())
+    assert main(["games"]) == 141
 
 
 def test_games_into_a_closed_pipe_ends_quietly(tmp_path):
