@@ -318,13 +318,12 @@ def _payload_files(payload) -> dict[str, bytes]:
     }
 
 
-def test_the_malicious_payload_is_live():
-    """Sanity check: unpickled naively, the payload does write its marker (so the next test means something)."""
-    import tempfile
-    with tempfile.TemporaryDirectory() as d:
-        marker = Path(d) / "marker"
-        pickle.loads(pickle.dumps(_Exec(marker)))
-        assert marker.exists()
+@pytest.mark.parametrize("payload_cls", [_Exec, _System])
+def test_the_malicious_payload_is_live(tmp_path, payload_cls):
+    """Sanity check: unpickled naively, each payload does write its marker (so the next test means something)."""
+    marker = tmp_path / "marker"
+    pickle.loads(pickle.dumps(payload_cls(marker)))
+    assert marker.exists()
 
 
 @pytest.mark.filterwarnings("ignore:Detected pickle protocol")

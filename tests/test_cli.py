@@ -355,7 +355,7 @@ def test_eval_model_with_damaged_metadata(capsys, tmp_path, metadata):
     path = tmp_path / "model.safetensors"
     save_file({"weight": torch.zeros(2)}, str(path), metadata=metadata)
     line = run_error(capsys, "eval", str(path))
-    assert str(path) in line
+    assert str(path) in line and "damaged metadata" in line
 
 
 def test_eval_model_with_unknown_setting_in_metadata(capsys, tmp_path):
