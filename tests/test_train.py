@@ -16,6 +16,7 @@ import pytest
 from atari_dqn.checkpoint import complete_checkpoints
 from atari_dqn.config import make_config
 from atari_dqn.evaluate import evaluate
+from atari_dqn.networks import cpu_has_bf16
 from atari_dqn.toy import CatchVectorEnv
 from atari_dqn.train import Trainer
 
@@ -39,9 +40,15 @@ def rows(path):
         return list(csv.DictReader(f))
 
 
-def test_dqn_solves_catch(tmp_path, cpu):
-    """DQN must reach at least 90% of the best possible return on the built-in pixel game."""
-    config = catch_config()
+@pytest.mark.parametrize("precision", [
+    "fp32",
+    pytest.param("bf16", marks=pytest.mark.skipif(
+        not cpu_has_bf16(), reason="this CPU has no native bfloat16: emulated bf16 is too slow for the suite")),
+])
+def test_dqn_solves_catch(tmp_path, cpu, precision):
+    """DQN must reach at least 90% of the best possible return on the built-in pixel game, in fp32
+    and in the bf16 that `precision=auto` picks on CPUs with native bfloat16."""
+    config = catch_config(precision=precision)
     trainer = Trainer(config, tmp_path, cpu, progress=False, tensorboard=False)
     trainer.run()
     result = evaluate(trainer.agent.online, config, episodes=20, epsilon=0.0, seed=123)
