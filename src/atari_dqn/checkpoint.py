@@ -163,7 +163,8 @@ def load_run_checkpoint(run_dir: Path, warn: Callable[[str], None] = print) -> t
     """
     candidates = complete_checkpoints(run_dir)
     if not candidates:
-        raise UserError(f"{run_dir} holds no checkpoint to resume from")
+        raise UserError(f"{run_dir} holds no checkpoint to resume from; start the run again with "
+                        f"atari-dqn train --force --run-dir {run_dir} (and its settings), or choose another --run-dir")
     skipped: list[str] = []
     for directory in reversed(candidates):
         try:

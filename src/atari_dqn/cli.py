@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import NoReturn
 
 from atari_dqn.errors import UserError
+from atari_dqn.runlock import LOCK_NAME, RunLock
 
 EXIT_USAGE = 2
 
@@ -137,19 +138,30 @@ def cmd_train(args: argparse.Namespace) -> int:
     run_dir = args.run_dir or Path("runs") / f"{display_name(config.game)}-{config.preset}-seed{config.seed}"
     if run_dir.exists() and not run_dir.is_dir():
         raise UserError(f"--run-dir {run_dir} is a file, not a directory")
-    if run_dir.exists() and any(run_dir.iterdir()):
-        if not args.force:
-            raise UserError(f"run directory {run_dir} already exists; continue it with --resume {run_dir}, "
-                            f"or pass --force to start it again from scratch")
-        _clear_run_dir(run_dir)
+    created = not run_dir.exists()
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise UserError(f"cannot create run directory {run_dir}: {e.strerror}") from None
-    print(f"training {display_name(config.game)} ({config.preset} preset, {config.protocol} protocol) for "
-          f"{config.total_frames:,} frames ({config.total_frames // config.action_repeat_frames:,} agent steps) "
-          f"on {device}, {config.num_envs} envs; run directory {run_dir}", flush=True)
-    return _train(Trainer(config, run_dir, device, progress=not args.no_progress), run_dir)
+    with RunLock(run_dir):  # refuses while another process trains here
+        if not created and any(p.name != LOCK_NAME for p in run_dir.iterdir()):
+            if not args.force:
+                raise UserError(_existing_run_message(run_dir))
+            _clear_run_dir(run_dir)
+        print(f"training {display_name(config.game)} ({config.preset} preset, {config.protocol} protocol) for "
+              f"{config.total_frames:,} frames ({config.total_frames // config.action_repeat_frames:,} agent "
+              f"steps) on {device}, {config.num_envs} envs; run directory {run_dir}", flush=True)
+        return _train(Trainer(config, run_dir, device, progress=not args.no_progress), run_dir)
+
+
+def _existing_run_message(run_dir: Path) -> str:
+    from atari_dqn.checkpoint import complete_checkpoints
+
+    if complete_checkpoints(run_dir):
+        return (f"run directory {run_dir} already exists; continue it with --resume {run_dir}, "
+                f"or pass --force to start it again from scratch")
+    return (f"run directory {run_dir} holds a run that saved no checkpoint (it cannot be resumed); "
+            f"pass --force to start it again from scratch, or choose another --run-dir")
 
 
 def _resume(args: argparse.Namespace) -> int:
@@ -157,7 +169,7 @@ def _resume(args: argparse.Namespace) -> int:
 
     given = [flag for flag, value in (("--game", args.game), ("--preset", args.preset), ("--seed", args.seed),
                                       ("--envs", args.envs), ("--run-dir", args.run_dir), ("--set", args.overrides),
-                                      ("--force", args.force)) if value]
+                                      ("--force", args.force or None)) if value not in (None, [])]
     if given:
         raise UserError(f"--resume continues a run with its own settings; drop {', '.join(given)} "
                         f"(only --frames, --device and --no-progress may be given)")
@@ -165,8 +177,9 @@ def _resume(args: argparse.Namespace) -> int:
     if not run_dir.is_dir():
         raise UserError(f"--resume {run_dir}: no such run directory")
     device = _device(args.device)
-    trainer = Trainer.resume(run_dir, device, total_frames=args.frames, progress=not args.no_progress)
-    return _train(trainer, run_dir)
+    with RunLock(run_dir):
+        trainer = Trainer.resume(run_dir, device, total_frames=args.frames, progress=not args.no_progress)
+        return _train(trainer, run_dir)
 
 
 def _train(trainer, run_dir: Path) -> int:
@@ -178,17 +191,24 @@ def _train(trainer, run_dir: Path) -> int:
 
 
 def _clear_run_dir(run_dir: Path) -> None:
-    """--force: remove what an earlier run left (only the files a run writes)."""
+    """--force: remove what an earlier run left (only the files a run writes), completely or not at all
+    started: a file that cannot be removed ends the command before the new run writes anything."""
     import shutil
 
     from atari_dqn.checkpoint import CHECKPOINTS_DIR
 
-    for name in ("config.json", "episodes.csv", "train.csv", "evals.csv", "summary.json", "model.safetensors"):
-        (run_dir / name).unlink(missing_ok=True)
-    for path in run_dir.glob("eval-*.json"):
-        path.unlink()
-    for name in (CHECKPOINTS_DIR, "tensorboard"):
-        shutil.rmtree(run_dir / name, ignore_errors=True)
+    names = ["config.json", "episodes.csv", "train.csv", "evals.csv", "summary.json", "model.safetensors",
+             CHECKPOINTS_DIR, "tensorboard"]
+    paths = [run_dir / name for name in names] + sorted(run_dir.glob("eval-*.json"))
+    for path in paths:
+        try:
+            if path.is_symlink() or path.is_file():
+                path.unlink()  # a link goes, never what it points to
+            elif path.is_dir():
+                shutil.rmtree(path)
+        except OSError as e:
+            raise UserError(f"--force: cannot remove {path}: {e.strerror or e}; the old run is not fully "
+                            f"removed, so no new run was started in {run_dir}") from None
 
 
 def _load_weights(path: Path):
