@@ -14,8 +14,9 @@ $(VENV)/.installed: pyproject.toml
 
 install: $(VENV)/.installed
 
+# --resume takes the game from the run itself, so GAME is passed only to new runs.
 train: install
-	$(BIN)/atari-dqn train --game $(GAME) $(ARGS)
+	$(BIN)/atari-dqn train $(if $(findstring --resume,$(ARGS)),,--game $(GAME)) $(ARGS)
 
 test: install
 	$(BIN)/python -m pytest -q

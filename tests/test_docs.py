@@ -33,3 +33,19 @@ def test_the_docs_compare_with_the_paper_s_200m_frames():
         assert "50M frames" not in text and "50M emulator frames" not in text, page
     assert "200M frames" in (ROOT / "README.md").read_text()
     assert "200M frames" in (ROOT / "docs" / "settings.md").read_text()
+
+
+def _make_train_command(*variables: str) -> str:
+    import subprocess
+
+    out = subprocess.run(["make", "-n", "-C", str(ROOT), "train", *variables], capture_output=True, text=True,
+                         check=True).stdout
+    (line,) = [line for line in out.splitlines() if "atari-dqn train" in line]
+    return line
+
+
+def test_make_train_resume_runs_as_the_readme_shows():
+    """`make train ARGS="--resume runs/..."` must not add --game, which --resume refuses."""
+    line = _make_train_command("ARGS=--resume runs/DemonAttack-nature-seed0")
+    assert line.endswith("atari-dqn train  --resume runs/DemonAttack-nature-seed0") and "--game" not in line
+    assert "--game Pong --frames 10M" in _make_train_command("GAME=Pong", "ARGS=--frames 10M")
