@@ -512,3 +512,16 @@ def test_subprocess_exit_code_and_no_traceback(tmp_path):
     assert "demon_attack" in lines[0]
     assert proc.stdout == ""
     assert list(tmp_path.iterdir()) == []  # no run directory was created
+
+
+def test_version(capsys):
+    with pytest.raises(SystemExit) as done:
+        main(["--version"])
+    assert done.value.code == 0
+    assert capsys.readouterr().out.strip() == f"atari-dqn {atari_dqn.__version__}"
+
+
+@pytest.mark.parametrize("flag, what", [("--game", "unknown game ''"), ("--preset", "unknown preset ''")])
+def test_an_empty_game_or_preset_is_refused_not_defaulted(capsys, flag, what):
+    line = run_error(capsys, "train", flag, "", "--device", "cpu")
+    assert what in line

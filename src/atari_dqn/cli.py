@@ -77,7 +77,10 @@ _probability = _number(lambda v: 0.0 <= v <= 1.0, "in [0, 1]")
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from atari_dqn import __version__
+
     parser = _Parser(prog="atari-dqn", description="Nature DQN and its successors on Atari 2600 games.")
+    parser.add_argument("--version", action="version", version=f"atari-dqn {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     p = sub.add_parser("train", help="train an agent, or resume a run")
@@ -127,13 +130,13 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.resume is not None:
         return _resume(args)
     overrides = parse_overrides(args.overrides)
-    overrides["game"] = normalize_game(args.game or "DemonAttack")
+    overrides["game"] = normalize_game("DemonAttack" if args.game is None else args.game)
     overrides["seed"] = 0 if args.seed is None else args.seed
     if args.frames is not None:
         overrides["total_frames"] = args.frames
     if args.envs is not None:
         overrides["num_envs"] = args.envs
-    config = make_config(args.preset or "nature", overrides)
+    config = make_config("nature" if args.preset is None else args.preset, overrides)
     device = _device(args.device)
     run_dir = args.run_dir or Path("runs") / f"{display_name(config.game)}-{config.preset}-seed{config.seed}"
     if run_dir.exists() and not run_dir.is_dir():
