@@ -525,3 +525,65 @@ def test_version(capsys):
 def test_an_empty_game_or_preset_is_refused_not_defaulted(capsys, flag, what):
     line = run_error(capsys, "train", flag, "", "--device", "cpu")
     assert what in line
+
+
+def _fake_evaluate(network, config, *, episodes, epsilon, seed, protocol=None, device=None):
+    from atari_dqn.envs import PROTOCOLS
+    from atari_dqn.evaluate import EvalResult
+
+    return EvalResult(game=config.game, protocol=PROTOCOLS[protocol or config.protocol].to_dict(), epsilon=epsilon,
+                      seed=seed, scores=[100.0] * episodes, lengths_frames=[400] * episodes)
+
+
+def _run_with_model_and_checkpoint(tmp_path, model_frames, checkpoint_frames):
+    from atari_dqn.checkpoint import save_model, save_run_checkpoint
+    from atari_dqn.networks import QNetwork
+
+    run, config = tmp_path / "run", make_config()
+    run.mkdir()
+    save_model(run / "model.safetensors", QNetwork(6), config, 6, frames=model_frames, updates=model_frames // 16)
+    state = {"config": config.to_dict(), "num_actions": 6, "agent": {"online": QNetwork(6).state_dict()},
+             "counters": {"steps": checkpoint_frames // 4, "updates": checkpoint_frames // 16}}
+    save_run_checkpoint(run, checkpoint_frames, state, None, keep=3)
+    return run
+
+
+def test_eval_names_the_weights_and_takes_a_checkpoint_newer_than_the_model(monkeypatch, capsys, tmp_path):
+    monkeypatch.setattr(atari_dqn.evaluate, "evaluate", _fake_evaluate)
+    run = _run_with_model_and_checkpoint(tmp_path, model_frames=1_000_000, checkpoint_frames=2_000_000)
+    assert main(["eval", str(run), "--episodes", "2", "--device", "cpu"]) == 0
+    out = capsys.readouterr().out
+    assert "weights: " + str(run / "checkpoints") in out and "2,000,000 frames, 125,000 updates" in out
+    assert "newer than model.safetensors (1,000,000 frames)" in out
+    saved = json.loads((run / "eval-nature-eps0.05-2ep-seed0.json").read_text())["weights"]
+    assert saved["frames"] == 2_000_000 and saved["updates"] == 125_000 and "newer" in saved["note"]
+
+
+def test_eval_takes_the_model_when_it_is_as_new_as_the_newest_checkpoint(monkeypatch, capsys, tmp_path):
+    monkeypatch.setattr(atari_dqn.evaluate, "evaluate", _fake_evaluate)
+    run = _run_with_model_and_checkpoint(tmp_path, model_frames=2_000_000, checkpoint_frames=2_000_000)
+    assert main(["eval", str(run), "--episodes", "2", "--device", "cpu"]) == 0
+    out = capsys.readouterr().out
+    assert f"weights: {run / 'model.safetensors'} (2,000,000 frames, 125,000 updates)" in out and "newer" not in out
+
+
+def test_eval_of_one_checkpoint_folder(monkeypatch, capsys, tmp_path):
+    from atari_dqn.checkpoint import complete_checkpoints
+
+    monkeypatch.setattr(atari_dqn.evaluate, "evaluate", _fake_evaluate)
+    run = _run_with_model_and_checkpoint(tmp_path, model_frames=2_000_000, checkpoint_frames=1_000_000)
+    (folder,) = complete_checkpoints(run)
+    out_file = tmp_path / "result.json"
+    assert main(["eval", str(folder), "--episodes", "2", "--device", "cpu", "--out", str(out_file)]) == 0
+    assert f"weights: {folder} (1,000,000 frames" in capsys.readouterr().out
+    assert json.loads(out_file.read_text())["weights"]["path"] == str(folder)
+
+
+@pytest.mark.parametrize("where", ["missing/dir/result.json", "."])
+def test_eval_checks_that_it_can_write_before_it_plays(capsys, tmp_path, where):
+    from atari_dqn.checkpoint import save_model
+    from atari_dqn.networks import QNetwork
+
+    save_model(tmp_path / "m.safetensors", QNetwork(6), make_config(), 6)
+    line = run_error(capsys, "eval", str(tmp_path / "m.safetensors"), "--out", str(tmp_path / where))
+    assert "cannot write the result" in line  # and the autouse stand-in shows no episode was played

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from atari_dqn.checkpoint import complete_checkpoints
+from atari_dqn.checkpoint import complete_checkpoints, model_training
 from atari_dqn.config import make_config
 from atari_dqn.evaluate import evaluate
 from atari_dqn.networks import cpu_has_bf16
@@ -94,6 +94,8 @@ def test_run_directory_holds_config_metrics_checkpoint_and_model(tmp_path, cpu):
     assert (tmp_path / "model.safetensors").stat().st_size > 0
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["steps"] >= 1_500 and summary["protocol"]["name"] == "nature"
+    # The model file records how long its weights trained.
+    assert model_training(tmp_path / "model.safetensors") == (summary["frames"], summary["updates"])
 
 
 def _cli(*args, **kwargs):

@@ -77,16 +77,31 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
     return state
 
 
-def save_model(path: Path, network: torch.nn.Module, config: Config, num_actions: int) -> None:
+def save_model(path: Path, network: torch.nn.Module, config: Config, num_actions: int, *,
+               frames: int | None = None, updates: int | None = None) -> None:
     """Atomically write the online network's weights as safetensors, with the config it needs."""
-    save_weights(path, network.state_dict(), config, num_actions)
+    save_weights(path, network.state_dict(), config, num_actions, frames=frames, updates=updates)
 
 
-def save_weights(path: Path, weights: dict[str, torch.Tensor], config: Config, num_actions: int) -> None:
-    """Atomically write Q-network weights as safetensors, with the config and action count."""
+def save_weights(path: Path, weights: dict[str, torch.Tensor], config: Config, num_actions: int, *,
+                 frames: int | None = None, updates: int | None = None) -> None:
+    """Atomically write Q-network weights as safetensors, with the config, the action count and,
+    when known, the frames and updates they were trained for."""
     tensors = {k: v.detach().cpu().contiguous() for k, v in weights.items()}
     metadata = {"format": MODEL_FORMAT, "config": json.dumps(config.to_dict()), "num_actions": str(num_actions)}
+    metadata.update({k: str(v) for k, v in (("frames", frames), ("updates", updates)) if v is not None})
     atomic_write(path, lambda tmp: save_file(tensors, str(tmp), metadata=metadata))
+
+
+def model_training(path: Path) -> tuple[int | None, int | None]:
+    """(frames, updates) a model file records; None for what it does not (files of 0.1.0)."""
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            metadata = f.metadata() or {}
+        return (int(metadata["frames"]) if "frames" in metadata else None,
+                int(metadata["updates"]) if "updates" in metadata else None)
+    except (SafetensorError, OSError, ValueError):
+        return None, None
 
 
 def load_model(path: Path) -> tuple[dict[str, torch.Tensor], Config, int]:

@@ -9,6 +9,7 @@ import argparse
 import json
 import math
 import sys
+from dataclasses import dataclass
 from collections.abc import Callable
 from pathlib import Path
 from typing import NoReturn
@@ -100,12 +101,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="no progress bar or progress lines")
 
     p = sub.add_parser("eval", help="evaluate a trained agent")
-    p.add_argument("run", type=Path, help="a run directory or a model file (.safetensors)")
+    p.add_argument("run", type=Path, help="a run directory, one checkpoint folder, or a model file (.safetensors)")
     p.add_argument("--episodes", type=_positive_count, help="default: the run's preset (nature 30, report 10)")
     p.add_argument("--epsilon", type=_probability, help="default: the run's preset (nature 0.05, report 0.01)")
     p.add_argument("--protocol", choices=("nature", "sticky"), help="default: the protocol the run trained under")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+    p.add_argument("--out", type=Path, metavar="FILE",
+                   help="write the result here (default: eval-PROTOCOL-epsE-Nep-seedS.json in the run directory)")
 
     sub.add_parser("games", help="list the games")
 
@@ -214,26 +217,70 @@ def _clear_run_dir(run_dir: Path) -> None:
                             f"removed, so no new run was started in {run_dir}") from None
 
 
-def _load_weights(path: Path):
-    """(tensors, config, num_actions) from a model file, or from a run directory's model or checkpoint."""
-    from atari_dqn.checkpoint import complete_checkpoints, load_model, load_run_checkpoint
+@dataclass
+class _Weights:
+    """A Q-network's weights with what they are: where they came from and how long they trained."""
+
+    tensors: dict
+    config: object
+    num_actions: int
+    source: Path
+    frames: int | None
+    updates: int | None
+    note: str | None = None
+
+
+def _from_checkpoint(state: dict, directory: Path) -> _Weights:
     from atari_dqn.config import config_from_dict
+
+    try:
+        config = config_from_dict(state["config"], older_versions=True)
+        return _Weights(state["agent"]["online"], config, int(state["num_actions"]), directory,
+                        int(state["counters"]["steps"]) * config.action_repeat_frames,
+                        int(state["counters"]["updates"]))
+    except (KeyError, TypeError, ValueError):
+        raise UserError(f"{directory} is not an atari-dqn training checkpoint") from None
+
+
+def _load_weights(path: Path) -> _Weights:
+    """The weights of a model file, of one checkpoint folder, or of a run directory: its
+    model.safetensors, unless the run's newest checkpoint is newer (a resumed run killed with -9)."""
+    from atari_dqn.checkpoint import (STATE_FILE, complete_checkpoints, load_checkpoint, load_model,
+                                      load_run_checkpoint, model_training)
     from atari_dqn.train import MODEL_NAME
 
+    if path.is_dir() and (path / STATE_FILE).is_file():
+        return _from_checkpoint(load_checkpoint(path / STATE_FILE), path)
     if path.is_dir():
-        if (path / MODEL_NAME).exists():
-            return load_model(path / MODEL_NAME)
-        if complete_checkpoints(path):
-            state, _, directory = load_run_checkpoint(path, warn=lambda m: print(m, file=sys.stderr))
-            try:
-                return (state["agent"]["online"], config_from_dict(state["config"], older_versions=True),
-                        int(state["num_actions"]))
-            except (KeyError, TypeError, ValueError):
-                raise UserError(f"{directory} is not an atari-dqn training checkpoint") from None
-        raise UserError(f"{path} holds neither {MODEL_NAME} nor a checkpoint")
+        model, checkpoints = path / MODEL_NAME, complete_checkpoints(path)
+        newest = int(checkpoints[-1].name) if checkpoints and checkpoints[-1].name.isdigit() else None
+        if model.exists():
+            frames, updates = model_training(model)
+            if newest is None or frames is None or frames >= newest:
+                return _Weights(*load_model(model), model, frames, updates)
+            note = (f"the newest checkpoint ({newest:,} frames) is newer than {MODEL_NAME} ({frames:,} frames): "
+                    f"the run went on after the model was written, so the checkpoint is evaluated")
+        elif checkpoints:
+            note = f"no {MODEL_NAME} yet: the newest checkpoint is evaluated"
+        else:
+            raise UserError(f"{path} holds neither {MODEL_NAME} nor a checkpoint")
+        state, _, directory = load_run_checkpoint(path, warn=lambda m: print(m, file=sys.stderr))
+        weights = _from_checkpoint(state, directory)
+        weights.note = note
+        return weights
     if path.exists():
-        return load_model(path)
+        return _Weights(*load_model(path), path, *model_training(path))
     raise UserError(f"no run directory or model file at {path}")
+
+
+def _check_writable(path: Path) -> None:
+    """Before a long evaluation: fail now, not after it, if its result cannot be written."""
+    import os
+
+    parent = path.parent
+    if path.is_dir() or not parent.is_dir() or not os.access(parent, os.W_OK) \
+            or (path.exists() and not os.access(path, os.W_OK)):
+        raise UserError(f"cannot write the result to {path}; pass --out FILE in a writable place")
 
 
 def eval_path(path: Path, protocol: str, epsilon: float, episodes: int, seed: int) -> Path:
@@ -252,7 +299,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from atari_dqn.scores import comparison, comparison_lines
 
     path: Path = args.run
-    tensors, config, num_actions = _load_weights(path)
+    weights = _load_weights(path)
+    tensors, config, num_actions = weights.tensors, weights.config, weights.num_actions
     normalize_game(config.game)  # a model of a game this ale-py does not ship: one line, not a crash
     device = _device(args.device)
     network = QNetwork(num_actions, config.history_frames, bf16=use_bf16(config.precision, device))
@@ -263,10 +311,16 @@ def cmd_eval(args: argparse.Namespace) -> int:
     network.to(device)
     episodes = args.episodes or config.eval_episodes
     epsilon = config.eval_epsilon if args.epsilon is None else args.epsilon
-    out_path = eval_path(path, args.protocol or config.protocol, epsilon, episodes, args.seed)
+    out_path = args.out or eval_path(path, args.protocol or config.protocol, epsilon, episodes, args.seed)
+    _check_writable(out_path)
     result = evaluate(network, config, episodes=episodes, epsilon=epsilon, seed=args.seed,
                       protocol=args.protocol, device=device)
     name = display_name(config.game)
+    trained = ", ".join(f"{v:,} {unit}" for v, unit in ((weights.frames, "frames"), (weights.updates, "updates"))
+                        if v is not None) or "training length not recorded"
+    print(f"weights: {weights.source} ({trained})")
+    if weights.note:
+        print(f"  ({weights.note})")
     print(f"{name}: {episodes} episodes, epsilon {epsilon}, protocol {result.protocol['name']}, seed {args.seed}")
     for i, (score, length) in enumerate(zip(result.scores, result.lengths_frames), 1):
         print(f"  episode {i:3d}: score {score:10.1f}  ({length:,} frames)")
@@ -274,8 +328,11 @@ def cmd_eval(args: argparse.Namespace) -> int:
     for line in comparison_lines(result.mean, config.game):
         print(line)
     try:
-        out_path.write_text(json.dumps({**result.to_dict(), "comparison": comparison(result.mean, config.game)},
-                                       indent=2) + "\n")
+        out_path.write_text(json.dumps({
+            **result.to_dict(),
+            "weights": {"path": str(weights.source), "frames": weights.frames, "updates": weights.updates,
+                        "note": weights.note},
+            "comparison": comparison(result.mean, config.game)}, indent=2) + "\n")
     except OSError as e:
         raise UserError(f"cannot write {out_path}: {e.strerror}") from None
     print(f"wrote {out_path}")
@@ -308,9 +365,10 @@ def cmd_export(args: argparse.Namespace) -> int:
 
     if not args.run.is_dir():
         raise UserError(f"export: {args.run} is not a run directory")
-    tensors, config, num_actions = _load_weights(args.run)
+    weights = _load_weights(args.run)
+    tensors, config, num_actions = weights.tensors, weights.config, weights.num_actions
     try:
-        save_weights(args.out, tensors, config, num_actions)
+        save_weights(args.out, tensors, config, num_actions, frames=weights.frames, updates=weights.updates)
     except OSError as e:
         raise UserError(f"cannot write {args.out}: {e.strerror or e}") from None
     print(f"wrote {args.out} ({num_actions} actions, {config.game}); evaluate it with: atari-dqn eval {args.out}")

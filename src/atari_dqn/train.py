@@ -428,7 +428,8 @@ class Trainer:
 
     def save_model(self) -> None:
         try:
-            checkpoint.save_model(self.run_dir / MODEL_NAME, self.agent.online, self.config, self.env.num_actions)
+            checkpoint.save_model(self.run_dir / MODEL_NAME, self.agent.online, self.config, self.env.num_actions,
+                                  frames=self.frames, updates=self.counters.updates)
         except OSError as e:
             raise UserError(f"cannot write {self.run_dir / MODEL_NAME}: {e.strerror or e}; "
                             f"the checkpoints in {self.run_dir} are intact") from None
