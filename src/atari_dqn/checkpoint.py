@@ -119,6 +119,8 @@ def load_model(path: Path) -> tuple[dict[str, torch.Tensor], Config, int]:
     try:
         config = config_from_dict(json.loads(metadata["config"]), older_versions=True)
         num_actions = int(metadata["num_actions"])
+        if not 1 <= num_actions <= 18:  # the ALE's full action set has 18
+            raise ValueError(f"num_actions {num_actions} is not in 1..18")
     except (KeyError, ValueError) as e:
         raise UserError(f"{path} has damaged metadata ({e})") from None
     return tensors, config, num_actions

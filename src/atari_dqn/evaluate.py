@@ -16,6 +16,7 @@ import torch
 from atari_dqn.agent import epsilon_greedy
 from atari_dqn.config import Config
 from atari_dqn.envs import PROTOCOLS, episode_seeds, make_env
+from atari_dqn.errors import UserError
 from atari_dqn.networks import QNetwork
 
 MAX_EVAL_ENVS = 8
@@ -49,6 +50,10 @@ def evaluate(network: QNetwork, config: Config, *, episodes: int, epsilon: float
     num_envs = min(episodes, MAX_EVAL_ENVS)
     quotas = np.full(num_envs, episodes // num_envs) + (np.arange(num_envs) < episodes % num_envs)
     env = make_env(config, num_envs, evaluation=True, protocol=proto.name)
+    if env.num_actions != network.num_actions:  # ale-py waits forever on an action it does not have
+        env.close()
+        raise UserError(f"the network has {network.num_actions} actions, {config.game} has {env.num_actions}: "
+                        f"these weights are not for this game")
     rng = np.random.default_rng([seed, 2])
     scores: list[float] = []
     lengths: list[int] = []
