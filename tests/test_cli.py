@@ -587,3 +587,9 @@ def test_eval_checks_that_it_can_write_before_it_plays(capsys, tmp_path, where):
     save_model(tmp_path / "m.safetensors", QNetwork(6), make_config(), 6)
     line = run_error(capsys, "eval", str(tmp_path / "m.safetensors"), "--out", str(tmp_path / where))
     assert "cannot write the result" in line  # and the autouse stand-in shows no episode was played
+
+
+@pytest.mark.parametrize("command", [["eval", "somewhere"], ["train", "--game", "catch"]])
+@pytest.mark.parametrize("value", ["-1", "2147483648", "x"])
+def test_a_seed_out_of_range_is_one_line(capsys, command, value):
+    assert "--seed" in run_error(capsys, *command, "--seed", value)

@@ -73,6 +73,17 @@ def _number(accept: Callable[[float], bool], wanted: str) -> Callable[[str], flo
     return parse
 
 
+def _seed(text: str) -> int:
+    """A seed: a whole number in [0, 2**31 - 1], the range every generator here takes."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if not 0 <= value <= 2**31 - 1:
+        raise argparse.ArgumentTypeError(f"must be in [0, 2147483647], got {text!r}")
+    return value
+
+
 _positive_seconds = _number(lambda v: math.isfinite(v) and v > 0, "a positive number of seconds")
 _probability = _number(lambda v: 0.0 <= v <= 1.0, "in [0, 1]")
 
@@ -89,7 +100,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", help="nature (Extended Data Table 1, the default) or report (the DemonAttack report)")
     p.add_argument("--frames", type=_frame_count,
                    help="training length in emulator frames, e.g. 10M (default: the paper's 200M)")
-    p.add_argument("--seed", type=int)
+    p.add_argument("--seed", type=_seed)
     p.add_argument("--resume", type=Path, metavar="RUN_DIR",
                    help="continue this run from its newest checkpoint (--frames may extend it)")
     p.add_argument("--envs", type=_positive_count, help="K environments stepped together (default: the preset's)")
@@ -105,7 +116,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=_positive_count, help="default: the run's preset (nature 30, report 10)")
     p.add_argument("--epsilon", type=_probability, help="default: the run's preset (nature 0.05, report 0.01)")
     p.add_argument("--protocol", choices=("nature", "sticky"), help="default: the protocol the run trained under")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
     p.add_argument("--out", type=Path, metavar="FILE",
                    help="write the result here (default: eval-PROTOCOL-epsE-Nep-seedS.json in the run directory)")
