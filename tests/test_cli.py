@@ -472,11 +472,6 @@ def test_games_lists_the_games(capsys):
 
 # --- one real process -----------------------------------------------------------------------------------
 
-def _cli_env():
-    src = str(Path(atari_dqn.__file__).resolve().parents[1])
-    return {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [src, os.environ.get("PYTHONPATH")]))}
-
-
 class _ClosedPipe(io.StringIO):
     """A stdout whose reader has gone: writes are buffered, the flush fails as a dead pipe does."""
 
@@ -490,9 +485,9 @@ def test_a_short_output_into_a_closed_pipe_ends_quietly_too(monkeypatch, capsys)
     assert main(["games"]) == 141
 
 
-def test_games_into_a_closed_pipe_ends_quietly(tmp_path):
+def test_games_into_a_closed_pipe_ends_quietly(tmp_path, cli_env):
     """`atari-dqn games | head`: the reader leaves before the output is written; no 'Broken pipe'."""
-    proc = subprocess.Popen([sys.executable, "-m", "atari_dqn.cli", "games"], cwd=tmp_path, env=_cli_env(),
+    proc = subprocess.Popen([sys.executable, "-m", "atari_dqn.cli", "games"], cwd=tmp_path, env=cli_env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     proc.stdout.close()  # long before the child has imported anything
     err = proc.stderr.read().decode()
@@ -500,9 +495,8 @@ def test_games_into_a_closed_pipe_ends_quietly(tmp_path):
     assert err == ""
 
 
-def test_subprocess_exit_code_and_no_traceback(tmp_path):
-    src = str(Path(atari_dqn.__file__).resolve().parents[1])
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [src, os.environ.get("PYTHONPATH")]))}
+def test_subprocess_exit_code_and_no_traceback(tmp_path, cli_env):
+    env = cli_env
     proc = subprocess.run([sys.executable, "-m", "atari_dqn.cli", "train", "--game", "demon_atack"],
                           cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2, proc.stderr

@@ -1,26 +1,21 @@
 """Evaluation refuses weights that do not fit the game, at once (ale-py would wait forever)."""
 
-import os
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 
-import atari_dqn
 from atari_dqn.checkpoint import MODEL_FORMAT, save_model
 from atari_dqn.cli import main
 from atari_dqn.config import make_config
 from atari_dqn.networks import QNetwork
 
 
-def test_eval_of_weights_for_another_action_count_is_one_line_not_a_hang(tmp_path):
+def test_eval_of_weights_for_another_action_count_is_one_line_not_a_hang(tmp_path, cli_env):
     model = tmp_path / "wrong.safetensors"
     save_model(model, QNetwork(18), make_config(), 18)  # DemonAttack has 6 actions
-    src = str(Path(atari_dqn.__file__).resolve().parents[1])
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [src, os.environ.get("PYTHONPATH")]))}
     proc = subprocess.run([sys.executable, "-m", "atari_dqn.cli", "eval", str(model), "--episodes", "1",
-                           "--device", "cpu"], env=env, capture_output=True, text=True, timeout=120)
+                           "--device", "cpu"], env=cli_env, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2
     lines = proc.stderr.splitlines()
     assert len(lines) == 1 and "18 actions" in lines[0] and "demon_attack has 6" in lines[0]

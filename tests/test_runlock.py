@@ -4,7 +4,6 @@ import os
 import signal
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 
@@ -41,16 +40,14 @@ class _Recorded(Exception):
 
 
 @pytest.fixture
-def holder(tmp_path):
+def holder(tmp_path, cli_env):
     """Another process that holds the lock on tmp_path/run, as a training run would."""
     run = tmp_path / "run"
     (run / "checkpoints").mkdir(parents=True)
     (run / "train.csv").write_text("frames\n1\n")
-    src = str(Path(atari_dqn.__file__).resolve().parents[1])
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [src, os.environ.get("PYTHONPATH")]))}
     code = ("import sys, time; from atari_dqn.runlock import RunLock; RunLock(sys.argv[1]).acquire(); "
             "print('locked', flush=True); time.sleep(120)")
-    proc = subprocess.Popen([sys.executable, "-c", code, str(run)], env=env, stdout=subprocess.PIPE, text=True)
+    proc = subprocess.Popen([sys.executable, "-c", code, str(run)], env=cli_env, stdout=subprocess.PIPE, text=True)
     assert proc.stdout.readline().strip() == "locked"
     yield run, proc
     proc.kill()
