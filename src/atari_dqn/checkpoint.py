@@ -22,41 +22,10 @@ from safetensors.torch import load_file, safe_open, save_file
 
 from atari_dqn.config import Config, config_from_dict
 from atari_dqn.errors import UserError
+from atari_dqn.files import atomic_write, fsync_dir, fsync_file
 
 MODEL_FORMAT = "atari-dqn-model-1"
 CHECKPOINT_FORMAT = "atari-dqn-checkpoint-1"
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _fsync_file(path: Path) -> None:
-    with open(path, "rb") as f:
-        os.fsync(f.fileno())
-
-
-def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
-    """Call `write(tmp)` on a temporary file beside `path`, fsync it, and rename it onto `path`."""
-    path = Path(path)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    tmp = Path(tmp_name)
-    try:
-        write(tmp)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        _fsync_file(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    _fsync_dir(path.parent)
 
 
 def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
@@ -159,12 +128,12 @@ def save_run_checkpoint(run_dir: Path, frames: int, state: dict[str, Any],
         save_checkpoint(tmp / STATE_FILE, state)
         if write_replay is not None:
             write_replay(tmp / REPLAY_FILE)
-            _fsync_file(tmp / REPLAY_FILE)
-        _fsync_dir(tmp)
+            fsync_file(tmp / REPLAY_FILE)
+        fsync_dir(tmp)
         if final.exists():  # saved twice at the same frame count (a stop right after a checkpoint)
             shutil.rmtree(final)
         os.replace(tmp, final)
-        _fsync_dir(root)
+        fsync_dir(root)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -305,6 +305,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     import torch
 
     from atari_dqn.evaluate import evaluate
+    from atari_dqn.files import write_text
     from atari_dqn.games import display_name, normalize_game
     from atari_dqn.networks import QNetwork, use_bf16
     from atari_dqn.scores import comparison, comparison_lines
@@ -339,7 +340,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     for line in comparison_lines(result.mean, config.game):
         print(line)
     try:
-        out_path.write_text(json.dumps({
+        write_text(out_path, json.dumps({
             **result.to_dict(),
             "weights": {"path": str(weights.source), "frames": weights.frames, "updates": weights.updates,
                         "note": weights.note},

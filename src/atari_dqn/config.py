@@ -224,7 +224,9 @@ def make_config(preset: str = "nature", overrides: dict[str, Any] | None = None)
 
 
 def save_config(config: Config, path: Path) -> None:
-    path.write_text(json.dumps(config.to_dict(), indent=2) + "\n")
+    from atari_dqn.files import write_text
+
+    write_text(path, json.dumps(config.to_dict(), indent=2) + "\n")
 
 
 def _from_version_0_1(data: dict[str, Any]) -> dict[str, Any] | None:

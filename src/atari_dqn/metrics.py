@@ -9,9 +9,10 @@ Every row carries `frames`, `steps` and `updates`, so curves can be drawn agains
 from __future__ import annotations
 
 import csv
-import os
 from pathlib import Path
 from typing import Any
+
+from atari_dqn.files import open_append
 
 EPISODE_FIELDS = ("frames", "steps", "updates", "env", "score", "length_frames")
 TRAIN_FIELDS = ("frames", "steps", "updates", "loss", "mean_q", "heldout_max_q", "epsilon", "frames_per_s")
@@ -20,10 +21,9 @@ EVAL_FIELDS = ("frames", "steps", "updates", "episodes", "epsilon", "mean", "std
 
 class _Csv:
     def __init__(self, path: Path, fields: tuple[str, ...], truncate_to: int | None = None) -> None:
-        if truncate_to is not None and path.exists() and path.stat().st_size > truncate_to:
-            os.truncate(path, truncate_to)  # drop rows written after the checkpoint we resume from
-        new = not path.exists() or path.stat().st_size == 0
-        self._file = open(path, "a", newline="")
+        # A resume drops the rows written after its checkpoint; a link at `path` is refused.
+        self._file = open_append(path, truncate_to)
+        new = self._file.tell() == 0
         self._writer = csv.DictWriter(self._file, fieldnames=fields)
         if new:
             self._writer.writeheader()

@@ -28,6 +28,7 @@ from atari_dqn.config import Config, config_from_dict, save_config
 from atari_dqn.envs import PROTOCOLS, VectorEnv, episode_seeds, make_env, restore_episodes
 from atari_dqn.errors import UserError
 from atari_dqn.evaluate import evaluate
+from atari_dqn.files import write_text
 from atari_dqn.metrics import MetricsWriter
 from atari_dqn.progress import Progress
 from atari_dqn.replay import Batch, ReplayMemory
@@ -93,6 +94,10 @@ class Trainer:
                  resume_state: dict[str, Any] | None = None, replay_file: Path | None = None) -> None:
         self.config = config
         self.run_dir = Path(run_dir)
+        for name in (checkpoint.CHECKPOINTS_DIR, "tensorboard"):  # written into, so never through a link
+            if (self.run_dir / name).is_symlink():
+                raise UserError(f"{self.run_dir / name} is a symbolic link; atari-dqn does not write through "
+                                f"links (remove it, or start the run again with --force)")
         self.device = device
         self.protocol = PROTOCOLS[config.protocol]
         self.env = env if env is not None else make_env(config, config.num_envs)
@@ -433,5 +438,5 @@ class Trainer:
         except OSError as e:
             raise UserError(f"cannot write {self.run_dir / MODEL_NAME}: {e.strerror or e}; "
                             f"the checkpoints in {self.run_dir} are intact") from None
-        (self.run_dir / "summary.json").write_text(json.dumps({
+        write_text(self.run_dir / "summary.json", json.dumps({
             "frames": self.frames, **self.counters.__dict__, "protocol": self.protocol.to_dict()}, indent=2) + "\n")
