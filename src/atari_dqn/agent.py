@@ -57,6 +57,8 @@ class Agent:
             gradient_momentum=config.rmsprop_gradient_momentum,
             squared_gradient_momentum=config.rmsprop_squared_gradient_momentum,
             min_squared_gradient=config.rmsprop_min_squared_gradient, centered=config.rmsprop_centered)
+        self._optimizer_settings = [{k: v for k, v in group.items() if k != "params"}
+                                    for group in self.optimizer.param_groups]
         self.rng = np.random.default_rng([config.seed, 1])
 
     # ----------------------------------------------------------------- acting
@@ -99,4 +101,13 @@ class Agent:
         self.online.load_state_dict(state["online"])
         self.target.load_state_dict(state["target"])
         self.optimizer.load_state_dict(copy.deepcopy(state["optimizer"]))  # never share tensors
+        # torch checks neither the shapes of the optimizer's state nor its settings: a wrong one
+        # would fail (or silently change the update) only later, inside the loop.
+        for group, saved in zip(self.optimizer.param_groups, self._optimizer_settings):
+            if {key: group[key] for key in saved} != saved:
+                raise ValueError("the optimizer settings in the checkpoint differ from the run's config")
+            for p in group["params"]:
+                for name, value in self.optimizer.state[p].items():
+                    if not isinstance(value, torch.Tensor) or value.shape != p.shape:
+                        raise ValueError(f"optimizer state {name} does not fit its parameter")
         self.rng.bit_generator.state = state["rng"]

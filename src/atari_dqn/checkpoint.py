@@ -12,6 +12,7 @@ import json
 import os
 import shutil
 import tempfile
+import zipfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -36,10 +37,18 @@ def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
 def load_checkpoint(path: Path) -> dict[str, Any]:
     """Load a checkpoint safely; a missing, corrupt or foreign file raises UserError."""
     try:
+        # torch.load does not check the zip's CRCs, so a flipped bit in a tensor would load as a
+        # silently different number: check them first (about 30 ms for a Nature checkpoint).
+        with zipfile.ZipFile(path) as archive:
+            damaged = archive.testzip()
+        if damaged is not None:
+            raise UserError(f"{path} is damaged (its record {damaged} fails its checksum)")
         state = torch.load(path, map_location="cpu", weights_only=True)
     except FileNotFoundError:
         raise UserError(f"no checkpoint at {path}") from None
-    except Exception as e:  # torch raises many types for a damaged file
+    except UserError:
+        raise
+    except Exception as e:  # torch and zipfile raise many types for a damaged file
         raise UserError(f"{path} is not a readable atari-dqn checkpoint ({type(e).__name__})") from None
     if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
         raise UserError(f"{path} is not an atari-dqn checkpoint")
@@ -59,7 +68,24 @@ def save_weights(path: Path, weights: dict[str, torch.Tensor], config: Config, n
     tensors = {k: v.detach().cpu().contiguous() for k, v in weights.items()}
     metadata = {"format": MODEL_FORMAT, "config": json.dumps(config.to_dict()), "num_actions": str(num_actions)}
     metadata.update({k: str(v) for k, v in (("frames", frames), ("updates", updates)) if v is not None})
+    metadata[CHECKSUM_KEY] = _checksum(tensors, metadata)
     atomic_write(path, lambda tmp: save_file(tensors, str(tmp), metadata=metadata))
+
+
+CHECKSUM_KEY = "sha256"
+
+
+def _checksum(tensors: dict[str, torch.Tensor], metadata: dict[str, str]) -> str:
+    """SHA-256 over the metadata (but this key) and every tensor's name, dtype, shape and bytes:
+    safetensors has no checksum of its own, and a flipped bit in a weight would load silently."""
+    import hashlib
+
+    digest = hashlib.sha256(json.dumps({k: v for k, v in sorted(metadata.items()) if k != CHECKSUM_KEY}).encode())
+    for name in sorted(tensors):
+        tensor = tensors[name]
+        digest.update(f"{name}|{tensor.dtype}|{tuple(tensor.shape)}|".encode())
+        digest.update(tensor.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes())
+    return digest.hexdigest()
 
 
 def model_training(path: Path) -> tuple[int | None, int | None]:
@@ -85,6 +111,9 @@ def load_model(path: Path) -> tuple[dict[str, torch.Tensor], Config, int]:
         raise UserError(f"{path} is not a readable safetensors model ({type(e).__name__})") from None
     if metadata.get("format") != MODEL_FORMAT:
         raise UserError(f"{path} is not an atari-dqn model file")
+    # Files of atari-dqn 0.1.0 have no checksum; every later one must match its own.
+    if CHECKSUM_KEY in metadata and metadata[CHECKSUM_KEY] != _checksum(tensors, metadata):
+        raise UserError(f"{path} is damaged (its checksum does not match its contents)")
     try:
         config = config_from_dict(json.loads(metadata["config"]), older_versions=True)
         num_actions = int(metadata["num_actions"])
@@ -109,6 +138,49 @@ def complete_checkpoints(run_dir: Path) -> list[Path]:
     return sorted(p for p in root.iterdir() if p.is_dir() and p.name.isdigit())
 
 
+MANIFEST_FILE = "manifest.json"
+
+
+def _sha256(path: Path) -> str:
+    import hashlib
+
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(1 << 22):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def _write_manifest(directory: Path) -> None:
+    """Record the SHA-256 of every file in a checkpoint directory: torch.load checks no checksum
+    and the zip headers carry fields nobody reads, so only this catches every flipped bit."""
+    sums = {p.name: _sha256(p) for p in sorted(directory.iterdir()) if p.name != MANIFEST_FILE}
+    (directory / MANIFEST_FILE).write_text(json.dumps(sums, indent=2) + "\n")
+    fsync_file(directory / MANIFEST_FILE)
+
+
+def verify_checkpoint_dir(directory: Path) -> None:
+    """Raise UserError if a file of the checkpoint directory differs from its manifest (checkpoints
+    written before manifests existed have none and are not checked)."""
+    manifest = Path(directory) / MANIFEST_FILE
+    if not manifest.exists():
+        return
+    try:
+        sums = json.loads(manifest.read_text())
+        if not isinstance(sums, dict):
+            raise ValueError("not a mapping")
+    except (OSError, ValueError, UnicodeDecodeError) as e:
+        raise UserError(f"{manifest} is damaged ({type(e).__name__})") from None
+    for name, expected in sums.items():
+        path = Path(directory) / str(name)
+        if name not in (STATE_FILE, REPLAY_FILE):
+            raise UserError(f"{manifest} names an unexpected file {name!r}")
+        if not path.is_file():
+            raise UserError(f"{path} is missing (its checkpoint's manifest lists it)")
+        if _sha256(path) != expected:
+            raise UserError(f"{path} is damaged (its SHA-256 differs from the checkpoint's manifest)")
+
+
 def save_run_checkpoint(run_dir: Path, frames: int, state: dict[str, Any],
                         write_replay: Callable[[Path], None] | None, keep: int) -> Path:
     """Write `checkpoints/<frames>/` (state.pt, and replay.npz if `write_replay`) atomically.
@@ -129,6 +201,7 @@ def save_run_checkpoint(run_dir: Path, frames: int, state: dict[str, Any],
         if write_replay is not None:
             write_replay(tmp / REPLAY_FILE)
             fsync_file(tmp / REPLAY_FILE)
+        _write_manifest(tmp)
         fsync_dir(tmp)
         if final.exists():  # saved twice at the same frame count (a stop right after a checkpoint)
             shutil.rmtree(final)
@@ -154,6 +227,7 @@ def load_run_checkpoint(run_dir: Path, warn: Callable[[str], None] = print) -> t
     skipped: list[str] = []
     for directory in reversed(candidates):
         try:
+            verify_checkpoint_dir(directory)
             state = load_checkpoint(directory / STATE_FILE)
         except UserError as e:
             skipped.append(f"{directory.name}: {e}")

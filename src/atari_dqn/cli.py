@@ -242,25 +242,31 @@ class _Weights:
 
 
 def _from_checkpoint(state: dict, directory: Path) -> _Weights:
+    from atari_dqn.checkpoint import STATE_FILE
     from atari_dqn.config import config_from_dict
+    from atari_dqn.train import check_state
 
+    source = directory / STATE_FILE
     try:
         config = config_from_dict(state["config"], older_versions=True)
-        return _Weights(state["agent"]["online"], config, int(state["num_actions"]), directory,
-                        int(state["counters"]["steps"]) * config.action_repeat_frames,
-                        int(state["counters"]["updates"]))
-    except (KeyError, TypeError, ValueError):
-        raise UserError(f"{directory} is not an atari-dqn training checkpoint") from None
+    except (KeyError, TypeError, ValueError) as e:
+        raise UserError(f"{source} does not hold a usable atari-dqn training config ({e})") from None
+    except UserError as e:
+        raise UserError(f"{source}: {e}") from None
+    check_state(state, config, source, weights_only=True)
+    return _Weights(state["agent"]["online"], config, state["num_actions"], directory,
+                    state["counters"]["steps"] * config.action_repeat_frames, state["counters"]["updates"])
 
 
 def _load_weights(path: Path) -> _Weights:
     """The weights of a model file, of one checkpoint folder, or of a run directory: its
     model.safetensors, unless the run's newest checkpoint is newer (a resumed run killed with -9)."""
     from atari_dqn.checkpoint import (STATE_FILE, complete_checkpoints, load_checkpoint, load_model,
-                                      load_run_checkpoint, model_training)
+                                      load_run_checkpoint, model_training, verify_checkpoint_dir)
     from atari_dqn.train import MODEL_NAME
 
     if path.is_dir() and (path / STATE_FILE).is_file():
+        verify_checkpoint_dir(path)
         return _from_checkpoint(load_checkpoint(path / STATE_FILE), path)
     if path.is_dir():
         model, checkpoints = path / MODEL_NAME, complete_checkpoints(path)
@@ -313,13 +319,16 @@ def cmd_eval(args: argparse.Namespace) -> int:
     path: Path = args.run
     weights = _load_weights(path)
     tensors, config, num_actions = weights.tensors, weights.config, weights.num_actions
-    normalize_game(config.game)  # a model of a game this ale-py does not ship: one line, not a crash
+    try:  # a model of a game this ale-py does not ship: one line, not a crash
+        config = config.replace(game=normalize_game(config.game))
+    except UserError as e:
+        raise UserError(f"{weights.source}: {e}") from None
     device = _device(args.device)
     network = QNetwork(num_actions, config.history_frames, bf16=use_bf16(config.precision, device))
     try:
         network.load_state_dict(tensors)
-    except RuntimeError:
-        raise UserError(f"{path}: the weights do not fit a Nature Q-network with {num_actions} actions") from None
+    except (RuntimeError, TypeError, AttributeError, KeyError, ValueError):
+        raise UserError(f"{weights.source}: the weights do not fit a Nature Q-network with {num_actions} actions") from None
     network.to(device)
     episodes = args.episodes or config.eval_episodes
     epsilon = config.eval_epsilon if args.epsilon is None else args.epsilon

@@ -218,20 +218,58 @@ class ReplayMemory:
                 put(name, getattr(self, name)[:, :filled])
 
     def load(self, path: Path) -> None:
-        """Fill this memory from a file written by `save`; a damaged or foreign file raises ValueError."""
+        """Fill this memory from a file written by `save`; a damaged or foreign file raises ValueError.
+
+        Every array's declared shape and dtype is checked against this memory before anything is
+        read, so a crafted file cannot make it allocate more than the memory itself; each record's
+        CRC is checked as it is read.
+        """
+        layout = [self.num_streams, self.slots_per_stream, self.history, *self.frames.shape[2:]]
         try:
-            with np.load(path, allow_pickle=False) as data:
-                layout = [self.num_streams, self.slots_per_stream, self.history, *self.frames.shape[2:]]
-                if data["layout"].tolist() != layout:
-                    raise ValueError(f"replay layout {data['layout'].tolist()} does not match {layout}")
-                written = data["written"]
-                if written.shape != self.written.shape:
-                    raise ValueError("replay stream count does not match")
+            with zipfile.ZipFile(path) as zf:
+                found = _read_npy(zf, "layout", None, None)
+                if found.ndim != 1 or found.tolist() != layout:
+                    raise ValueError(f"replay layout {found.tolist()[:8]} does not match {layout}")
+                written = _read_npy(zf, "written", self.written.shape, self.written.dtype)
+                if written.min() < 0:
+                    raise ValueError("replay frame counts are negative")
                 filled = int(min(written.max(), self.slots_per_stream))
                 for k in range(self.num_streams):
-                    self.frames[k, :filled] = data[f"frames_{k}"]
+                    _read_npy(zf, f"frames_{k}", (filled, *self.frames.shape[2:]), self.frames.dtype,
+                              out=self.frames[k, :filled])
                 for name in _SLOT_ARRAYS:
-                    getattr(self, name)[:, :filled] = data[name]
+                    target = getattr(self, name)
+                    target[:, :filled] = _read_npy(zf, name, (self.num_streams, filled), target.dtype)
                 self.written[:] = written
-        except (OSError, KeyError, zipfile.BadZipFile, EOFError) as e:
+        except ValueError:
+            raise
+        except Exception as e:  # zipfile, zlib and numpy raise many types for a damaged file
             raise ValueError(f"unreadable replay file ({type(e).__name__}: {e})") from None
+
+
+def _read_npy(zf: zipfile.ZipFile, name: str, shape: tuple[int, ...] | None, dtype: np.dtype | None,
+              out: np.ndarray | None = None) -> np.ndarray:
+    """Read `name`.npy from the archive after checking its header declares `shape` and `dtype`
+    (None: any, for the few-element layout record), straight into `out` when given."""
+    info = zf.getinfo(f"{name}.npy")
+    with zf.open(info) as f:
+        version = np.lib.format.read_magic(f)
+        if version not in ((1, 0), (2, 0)):
+            raise ValueError(f"replay record {name}: unsupported .npy version {version}")
+        read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+        found_shape, fortran, found_dtype = read_header(f)
+        if fortran or found_dtype.hasobject:
+            raise ValueError(f"replay record {name}: not a plain C-order array")
+        if shape is None:
+            if found_dtype.kind not in "iu" or len(found_shape) != 1 or found_shape[0] > 16:
+                raise ValueError(f"replay record {name}: unexpected {found_dtype} array of shape {found_shape}")
+        elif tuple(found_shape) != tuple(shape) or found_dtype != np.dtype(dtype):
+            raise ValueError(f"replay record {name}: {found_dtype} array of shape {tuple(found_shape)}, "
+                             f"this run needs {np.dtype(dtype)} of shape {tuple(shape)}")
+        assert out is None or out.flags.c_contiguous
+        array = out if out is not None else np.empty(found_shape, dtype=found_dtype)
+        view = memoryview(array.reshape(-1).view(np.uint8)) if array.size else memoryview(b"")
+        got = f.readinto(view) if array.size else 0
+        if got != array.nbytes or f.read(1):  # the extra read also makes zipfile check the CRC
+            raise ValueError(f"replay record {name}: holds {'more' if got == array.nbytes else 'less'} data than its header declares")
+    return array

@@ -17,7 +17,7 @@ import time
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import numpy as np
 import torch
@@ -28,6 +28,7 @@ from atari_dqn.config import Config, config_from_dict, save_config
 from atari_dqn.envs import PROTOCOLS, VectorEnv, episode_seeds, make_env, restore_episodes
 from atari_dqn.errors import UserError
 from atari_dqn.evaluate import evaluate
+from atari_dqn.games import normalize_game
 from atari_dqn.files import write_text
 from atari_dqn.metrics import MetricsWriter
 from atari_dqn.progress import Progress
@@ -128,10 +129,16 @@ class Trainer:
                progress: bool = True, tensorboard: bool = True, env: VectorEnv | None = None) -> "Trainer":
         """Continue the run in `run_dir` from its newest loadable checkpoint."""
         state, replay_file, directory = checkpoint.load_run_checkpoint(run_dir)
+        source = directory / checkpoint.STATE_FILE
         try:
             config = config_from_dict(state["config"])
-        except (KeyError, TypeError):
-            raise UserError(f"{directory} does not hold an atari-dqn training checkpoint") from None
+        except (KeyError, TypeError, ValueError) as e:
+            raise UserError(f"{source} does not hold a usable atari-dqn training config ({e})") from None
+        except UserError as e:
+            raise UserError(f"{source}: {e}") from None
+        if normalize_game(config.game) != config.game:
+            raise UserError(f"{source}: the checkpoint's game {config.game!r} is not a ROM id of this ale-py")
+        check_state(state, config, source)
         if total_frames is not None:
             config = config.replace(total_frames=total_frames)
         print(f"resuming {run_dir} from {state['counters']['steps'] * config.action_repeat_frames:,} frames "
@@ -362,6 +369,7 @@ class Trainer:
 
     def _load_state(self, state: dict[str, Any], replay_file: Path | None) -> None:
         try:
+            check_state(state, self.config, None, self.env.num_actions)
             if int(state["num_actions"]) != self.env.num_actions:
                 raise UserError(f"the checkpoint has {state['num_actions']} actions, the game "
                                 f"{self.config.game} has {self.env.num_actions}")
@@ -400,6 +408,8 @@ class Trainer:
                 self.replay.load(replay_file)
             except ValueError as e:
                 raise UserError(f"{replay_file}: {e}") from None
+            if int(self.replay.actions.max(initial=0)) >= self.env.num_actions:
+                raise UserError(f"{replay_file}: holds actions this game does not have")
         else:  # no saved memory: refill it with the current policy before learning goes on
             self.replay.add_first(np.arange(self.num_envs), self.obs)
             self.counters.learn_start_steps = self.counters.steps + self.config.replay_start_steps
@@ -440,3 +450,91 @@ class Trainer:
                             f"the checkpoints in {self.run_dir} are intact") from None
         write_text(self.run_dir / "summary.json", json.dumps({
             "frames": self.frames, **self.counters.__dict__, "protocol": self.protocol.to_dict()}, indent=2) + "\n")
+
+
+def check_state(state: Any, config: Config, source: Path | None, num_actions: int | None = None, *,
+                weights_only: bool = False) -> None:
+    """Refuse, in one line naming `source`, a checkpoint state whose parts are not what a run of
+    `config` writes (types, shapes, ranges), so that a crafted or damaged file fails here rather
+    than as a traceback (or a hang) later in the loop. `weights_only`: check only what playing
+    the online network needs (its weights, the action count and the counters)."""
+    where = f"{source}: " if source is not None else ""
+
+    def fail(what: str) -> NoReturn:
+        raise UserError(f"{where}the checkpoint {what}")
+
+    def tensor(value: Any, name: str, kinds: str, shape: tuple[int, ...]) -> torch.Tensor:
+        if not isinstance(value, torch.Tensor):
+            fail(f"entry {name} is a {type(value).__name__}, not a tensor")
+        if value.dtype.is_complex or value.dtype.is_floating_point != (kinds == "f") or \
+                (kinds == "u8" and value.dtype != torch.uint8) or tuple(value.shape) != shape:
+            fail(f"entry {name} is a {value.dtype} tensor of shape {tuple(value.shape)}, expected {shape}")
+        return value
+
+    def count(value: Any, name: str, high: int = 2**62) -> int:
+        if type(value) is not int or not 0 <= value <= high:
+            fail(f"entry {name} is {value!r}, not a count in [0, {high}]")
+        return value
+
+    if not isinstance(state, dict):
+        fail("is not a mapping")
+    needed = ("config", "num_actions", "counters", "agent") + (() if weights_only else (
+        "replay_rng", "torch_rng", "python_rng", "heldout", "episodes", "recent_scores", "accumulators", "metrics"))
+    missing = [key for key in needed if key not in state]
+    if missing:
+        fail(f"lacks {', '.join(missing)}")
+    count(state["num_actions"], "num_actions", 18)
+    if num_actions is not None and state["num_actions"] != num_actions:
+        raise UserError(f"{where}the checkpoint has {state['num_actions']} actions, the game {config.game} "
+                        f"has {num_actions}")
+    counters = state["counters"]
+    fields = {"steps", "updates"} if weights_only else set(Counters.__dataclass_fields__)
+    if not isinstance(counters, dict) or not fields <= set(counters) or (not weights_only and set(counters) != fields):
+        fail(f"counters are not {sorted(fields)}")
+    for key in sorted(fields):
+        count(counters[key], f"counters.{key}")
+    agent = state["agent"]
+    parts = {"online"} if weights_only else {"online", "target", "optimizer", "rng"}
+    if not isinstance(agent, dict) or not parts <= set(agent):
+        fail(f"agent entry lacks one of {', '.join(sorted(parts))}")
+    for name in sorted(parts & {"online", "target"}):
+        weights = agent[name]
+        if not isinstance(weights, dict) or not all(isinstance(v, torch.Tensor) for v in weights.values()):
+            fail(f"agent.{name} is not a mapping of tensors")
+    if weights_only:
+        return
+    k, frame = config.num_envs, (config.history_frames, 84, 84)
+    if state["heldout"] is not None:
+        tensor(state["heldout"], "heldout", "u8", (config.heldout_states, *frame))
+    episodes = state["episodes"]
+    if not isinstance(episodes, dict):
+        fail("episodes entry is not a mapping")
+    tensor(episodes.get("obs"), "episodes.obs", "u8", (k, *frame))
+    tensor(episodes.get("score"), "episodes.score", "f", (k,))
+    for name in ("lives", "length", "index"):
+        tensor(episodes.get(name), f"episodes.{name}", "i", (k,))
+    cap = config.max_episode_frames // config.action_repeat_frames + 2
+    length, index = episodes["length"], episodes["index"]
+    if int(length.min()) < 0 or int(length.max()) > cap or int(index.min()) < 0:
+        fail("episode lengths or indices are out of range")
+    actions = episodes.get("actions")
+    if not isinstance(actions, torch.Tensor) or actions.dtype != torch.uint8 or actions.dim() != 2 \
+            or actions.shape[0] != k or not max(1, int(length.max())) <= actions.shape[1] <= cap:
+        fail("episodes.actions does not fit the episode lengths")
+    if int(actions.max()) >= state["num_actions"]:
+        fail("episodes.actions holds actions the game does not have")
+    scores = state["recent_scores"]
+    if not isinstance(scores, list) or len(scores) > 100 or not all(type(v) in (int, float) for v in scores):
+        fail("recent_scores is not a list of at most 100 numbers")
+    accumulators = state["accumulators"]
+    if not isinstance(accumulators, dict):
+        fail("accumulators entry is not a mapping")
+    tensor(accumulators.get("loss_sum"), "accumulators.loss_sum", "f", ())
+    tensor(accumulators.get("q_sum"), "accumulators.q_sum", "f", ())
+    count(accumulators.get("logged_updates"), "accumulators.logged_updates", counters["updates"])
+    metrics = state["metrics"]
+    if not isinstance(metrics, dict) or not isinstance(metrics.get("offsets"), dict):
+        fail("metrics entry lacks its file offsets")
+    count(metrics.get("frames"), "metrics.frames")
+    for name, offset in metrics["offsets"].items():
+        count(offset, f"metrics.offsets.{name}")
