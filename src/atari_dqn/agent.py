@@ -107,6 +107,8 @@ class Agent:
             if {key: group[key] for key in saved} != saved:
                 raise ValueError("the optimizer settings in the checkpoint differ from the run's config")
             for p in group["params"]:
+                if self.optimizer.state[p] and set(self.optimizer.state[p]) != self.optimizer.STATE_KEYS:
+                    raise ValueError(f"optimizer state holds {sorted(self.optimizer.state[p])}")
                 for name, value in self.optimizer.state[p].items():
                     if not isinstance(value, torch.Tensor) or value.shape != p.shape:
                         raise ValueError(f"optimizer state {name} does not fit its parameter")

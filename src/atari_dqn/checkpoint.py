@@ -119,8 +119,15 @@ def load_model(path: Path) -> tuple[dict[str, torch.Tensor], Config, int]:
         num_actions = int(metadata["num_actions"])
         if not 1 <= num_actions <= 18:  # the ALE's full action set has 18
             raise ValueError(f"num_actions {num_actions} is not in 1..18")
+        for key in ("frames", "updates"):
+            if key in metadata and not 0 <= int(metadata[key]):
+                raise ValueError(f"{key} {metadata[key]} is negative")
+        if not all(t.is_floating_point() for t in tensors.values()):
+            raise ValueError("the weights are not floating point")
     except (KeyError, ValueError) as e:
         raise UserError(f"{path} has damaged metadata ({e})") from None
+    except UserError as e:  # the config: an unknown setting, a value out of range
+        raise UserError(f"{path}: {e}") from None
     return tensors, config, num_actions
 
 
@@ -178,7 +185,7 @@ def verify_checkpoint_dir(directory: Path) -> None:
         if not path.is_file():
             raise UserError(f"{path} is missing (its checkpoint's manifest lists it)")
         if _sha256(path) != expected:
-            raise UserError(f"{path} is damaged (its SHA-256 differs from the checkpoint's manifest)")
+            raise UserError(f"{path} is damaged: its SHA-256 differs from the one in {MANIFEST_FILE} beside it")
 
 
 def save_run_checkpoint(run_dir: Path, frames: int, state: dict[str, Any],

@@ -406,7 +406,7 @@ def main(argv: list[str] | None = None) -> int:
         sys.stdout.flush()  # inside the try: a reader that left (`| head`) ends quietly below
         return code
     except UserError as e:
-        print(f"atari-dqn: error: {e}", file=sys.stderr)
+        print(f"atari-dqn: error: {' '.join(str(e).split())}", file=sys.stderr)  # one line, always
         return EXIT_USAGE
     except BrokenPipeError:  # `atari-dqn games | head`: the reader left; end quietly, as Unix tools do
         _silence_stdout()

@@ -20,6 +20,8 @@ import torch
 class DeepMindRMSprop(torch.optim.Optimizer):
     """Centered RMSProp of Mnih et al. 2015 (see the module docstring for the rule)."""
 
+    STATE_KEYS = frozenset({"mean_grad", "mean_square"})  # per parameter, once it has been updated
+
     def __init__(self, params: Iterable[torch.nn.Parameter], lr: float = 0.00025,
                  gradient_momentum: float = 0.95, squared_gradient_momentum: float = 0.95,
                  min_squared_gradient: float = 0.01, centered: bool = True) -> None:

@@ -92,7 +92,8 @@ class Trainer:
 
     def __init__(self, config: Config, run_dir: Path, device: torch.device, *,
                  env: VectorEnv | None = None, progress: bool = True, tensorboard: bool = True,
-                 resume_state: dict[str, Any] | None = None, replay_file: Path | None = None) -> None:
+                 resume_state: dict[str, Any] | None = None, replay_file: Path | None = None,
+                 state_file: Path | None = None) -> None:
         self.config = config
         self.run_dir = Path(run_dir)
         for name in (checkpoint.CHECKPOINTS_DIR, "tensorboard"):  # written into, so never through a link
@@ -122,7 +123,7 @@ class Trainer:
         if resume_state is None:
             self._start_episodes()
         else:
-            self._load_state(resume_state, replay_file)
+            self._load_state(resume_state, replay_file, state_file)
 
     @classmethod
     def resume(cls, run_dir: Path, device: torch.device, *, total_frames: int | None = None,
@@ -136,7 +137,11 @@ class Trainer:
             raise UserError(f"{source} does not hold a usable atari-dqn training config ({e})") from None
         except UserError as e:
             raise UserError(f"{source}: {e}") from None
-        if normalize_game(config.game) != config.game:
+        try:
+            known = normalize_game(config.game) == config.game
+        except UserError as e:
+            raise UserError(f"{source}: {e}") from None
+        if not known:
             raise UserError(f"{source}: the checkpoint's game {config.game!r} is not a ROM id of this ale-py")
         check_state(state, config, source)
         if total_frames is not None:
@@ -145,7 +150,7 @@ class Trainer:
               f"({directory.name}){'' if replay_file else '; no replay memory saved, refilling it first'}",
               flush=True)
         return cls(config, run_dir, device, env=env, progress=progress, tensorboard=tensorboard,
-                   resume_state=state, replay_file=replay_file)
+                   resume_state=state, replay_file=replay_file, state_file=source)
 
     @property
     def frames(self) -> int:
@@ -367,12 +372,10 @@ class Trainer:
             "metrics": {"offsets": self.metrics.offsets(), "frames": self.frames},
         }
 
-    def _load_state(self, state: dict[str, Any], replay_file: Path | None) -> None:
+    def _load_state(self, state: dict[str, Any], replay_file: Path | None, source: Path | None) -> None:
+        where = f"{source}: " if source is not None else ""
         try:
-            check_state(state, self.config, None, self.env.num_actions)
-            if int(state["num_actions"]) != self.env.num_actions:
-                raise UserError(f"the checkpoint has {state['num_actions']} actions, the game "
-                                f"{self.config.game} has {self.env.num_actions}")
+            check_state(state, self.config, source, self.env.num_actions)
             self.counters = Counters(**state["counters"])
             self.agent.load_state_dict(state["agent"])
             self.replay.rng.bit_generator.state = state["replay_rng"]
@@ -390,8 +393,9 @@ class Trainer:
             self.loss_sum = acc["loss_sum"].to(self.device)
             self.q_sum = acc["q_sum"].to(self.device)
             self.logged_updates = int(acc["logged_updates"])
-        except (KeyError, TypeError, ValueError, RuntimeError, AttributeError) as e:
-            raise UserError(f"the checkpoint does not fit this run ({type(e).__name__}: {e})") from None
+        except (KeyError, TypeError, ValueError, RuntimeError, AttributeError, OverflowError, IndexError) as e:
+            first = str(e).strip().splitlines()[0] if str(e).strip() else ""
+            raise UserError(f"{where}the checkpoint does not fit this run ({type(e).__name__}: {first})") from None
         steps_cap = self.config.max_episode_frames // self.config.action_repeat_frames + 2
         self.action_log = np.zeros((self.num_envs, max(steps_cap, actions.shape[1])), dtype=np.uint8)
         self.action_log[:, :actions.shape[1]] = actions
@@ -400,7 +404,7 @@ class Trainer:
         seeds = episode_seeds(self.config.seed, np.arange(self.num_envs), self.episode_index)
         self.obs, self.lives = restore_episodes(self.env, seeds, self.action_log, self.length)
         if not np.array_equal(self.obs, episodes["obs"].numpy()):
-            raise UserError("the environments could not be brought back to the checkpoint's state "
+            raise UserError(f"{where}the environments could not be brought back to the checkpoint's state "
                             "(a different ale-py or ROM?); resume is not possible")
 
         if replay_file is not None:
