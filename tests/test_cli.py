@@ -4,6 +4,7 @@ Nothing here trains, evaluates or benchmarks: Trainer, evaluate and run_bench ar
 stand-ins that fail the test if reached, so a regression in an early check cannot start a run.
 """
 
+import argparse
 import io
 import json
 import os
@@ -587,3 +588,49 @@ def test_eval_checks_that_it_can_write_before_it_plays(capsys, tmp_path, where):
 @pytest.mark.parametrize("value", ["-1", "2147483648", "x"])
 def test_a_seed_out_of_range_is_one_line(capsys, command, value):
     assert "--seed" in run_error(capsys, *command, "--seed", value)
+
+
+# ----------------------------------------------------------------- the CLI explains itself
+def _subparsers():
+    from atari_dqn.cli import build_parser
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    return sub.choices
+
+
+def test_every_flag_has_help_that_states_its_real_default():
+    for command, parser in _subparsers().items():
+        for action in parser._actions:
+            if isinstance(action, argparse._HelpAction):
+                continue
+            assert action.help, f"{command} {action.dest} has no help"
+            default = action.default
+            if default not in (None, False, [], argparse.SUPPRESS):
+                shown = f"{default:g}" if isinstance(default, float) else str(default)
+                assert f"default {shown}" in action.help, f"{command} {action.dest}: help omits 'default {shown}'"
+
+
+def test_train_help_points_to_the_settings_and_the_listing_has_every_one(capsys):
+    import dataclasses
+
+    from atari_dqn.config import Config, make_config
+
+    with pytest.raises(SystemExit):
+        main(["train", "--help"])
+    assert "docs/settings.md" in capsys.readouterr().out and "atari-dqn settings" in _subparsers()["train"].epilog
+    assert main(["settings", "--preset", "report"]) == 0
+    lines = capsys.readouterr().out.splitlines()[1:]
+    report = make_config("report")
+    assert [line.split()[0] for line in lines] == [f.name for f in dataclasses.fields(Config)]
+    by_name = {line.split()[0]: line.split() for line in lines}
+    assert by_name["learning_rate"][1] == str(report.learning_rate)
+    assert by_name["target_update_period_steps"][1:4] == [f"{report.target_update_period_steps:_}", "agent", "steps"]
+    assert by_name["total_frames"][2] == "frames"
+
+
+@pytest.mark.parametrize("flag, key", [("--frames", "total_frames"), ("--envs", "num_envs")])
+def test_a_flag_and_a_set_that_disagree_are_refused(capsys, tmp_path, flag, key):
+    line = run_error(capsys, "train", flag, "8", "--set", f"{key}=16", "--run-dir", str(tmp_path / "r"))
+    assert flag in line and key in line and "disagree" in line
+    assert not (tmp_path / "r").exists()

@@ -88,6 +88,9 @@ _positive_seconds = _number(lambda v: math.isfinite(v) and v > 0, "a positive nu
 _probability = _number(lambda v: 0.0 <= v <= 1.0, "in [0, 1]")
 
 
+DEVICE_HELP = "where the networks run: cpu, cuda, or auto (a CUDA GPU when there is one; default auto)"
+
+
 def build_parser() -> argparse.ArgumentParser:
     from atari_dqn import __version__
 
@@ -95,16 +98,18 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"atari-dqn {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
-    p = sub.add_parser("train", help="train an agent, or resume a run")
+    p = sub.add_parser("train", help="train an agent, or resume a run",
+                       epilog="Every setting, with its default and unit: 'atari-dqn settings' or docs/settings.md; "
+                              "change any with --set KEY=VALUE.")
     p.add_argument("--game", help="any ALE game, e.g. DemonAttack, pong, ALE/Breakout-v5 (default DemonAttack)")
     p.add_argument("--preset", help="nature (Extended Data Table 1, the default) or report (the DemonAttack report)")
     p.add_argument("--frames", type=_frame_count,
                    help="training length in emulator frames, e.g. 10M (default: the paper's 200M)")
-    p.add_argument("--seed", type=_seed)
+    p.add_argument("--seed", type=_seed, help="seed of every random number generator of the run (default 0)")
     p.add_argument("--resume", type=Path, metavar="RUN_DIR",
                    help="continue this run from its newest checkpoint (--frames may extend it)")
     p.add_argument("--envs", type=_positive_count, help="K environments stepped together (default: the preset's)")
-    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help=DEVICE_HELP)
     p.add_argument("--run-dir", type=Path, help="where the run is written (default: runs/GAME-PRESET-seedN)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override any setting, e.g. --set batch_size=64 (repeatable)")
@@ -116,22 +121,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=_positive_count, help="default: the run's preset (nature 30, report 10)")
     p.add_argument("--epsilon", type=_probability, help="default: the run's preset (nature 0.05, report 0.01)")
     p.add_argument("--protocol", choices=("nature", "sticky"), help="default: the protocol the run trained under")
-    p.add_argument("--seed", type=_seed, default=0)
-    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+    p.add_argument("--seed", type=_seed, default=0,
+                   help="seed of the evaluation episodes (default 0); the same seed plays the same episodes")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help=DEVICE_HELP)
     p.add_argument("--out", type=Path, metavar="FILE",
                    help="write the result here (default: eval-PROTOCOL-epsE-Nep-seedS.json in the run directory)")
 
-    sub.add_parser("games", help="list the games")
+    sub.add_parser("games", help="list the games (ROM ids and the names they are shown by)")
 
     p = sub.add_parser("export", help="write a run's weights and config as one safetensors file")
     p.add_argument("run", type=Path, help="a run directory")
     p.add_argument("out", type=Path, help="the file to write, e.g. model.safetensors")
 
+    p = sub.add_parser("settings", help="list every setting with its default and unit")
+    p.add_argument("--preset", default="nature", help="whose defaults to show: nature or report (default nature)")
+
     p = sub.add_parser("bench", help="measure speed and memory on this machine")
-    p.add_argument("--game", default="DemonAttack")
-    p.add_argument("--envs", type=_positive_count, help="K environments (default: the nature preset's)")
-    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
-    p.add_argument("--seconds", type=_positive_seconds, default=10.0, help="time spent on each measurement")
+    p.add_argument("--game", default="DemonAttack", help="the game whose env is timed (default DemonAttack)")
+    p.add_argument("--envs", type=_positive_count, help="K environments (default: the nature preset's, 4)")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help=DEVICE_HELP)
+    p.add_argument("--seconds", type=_positive_seconds, default=10.0,
+                   help="seconds spent on each measurement (default 10)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     return parser
 
@@ -146,10 +156,12 @@ def cmd_train(args: argparse.Namespace) -> int:
     overrides = parse_overrides(args.overrides)
     overrides["game"] = normalize_game("DemonAttack" if args.game is None else args.game)
     overrides["seed"] = 0 if args.seed is None else args.seed
-    if args.frames is not None:
-        overrides["total_frames"] = args.frames
-    if args.envs is not None:
-        overrides["num_envs"] = args.envs
+    for flag, key, value in (("--frames", "total_frames", args.frames), ("--envs", "num_envs", args.envs)):
+        if value is None:
+            continue
+        if key in overrides and overrides[key] != value:
+            raise UserError(f"{flag} {value:,} and --set {key}={overrides[key]:,} disagree; give one of them")
+        overrides[key] = value
     config = make_config("nature" if args.preset is None else args.preset, overrides)
     device = _device(args.device)
     run_dir = args.run_dir or Path("runs") / f"{display_name(config.game)}-{config.preset}-seed{config.seed}"
@@ -371,6 +383,13 @@ def cmd_games(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_settings(args: argparse.Namespace) -> int:
+    from atari_dqn.config import settings_listing
+
+    print(settings_listing(args.preset), end="")
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from atari_dqn.bench import format_report, run_bench
     from atari_dqn.games import normalize_game
@@ -396,7 +415,8 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = {"train": cmd_train, "eval": cmd_eval, "games": cmd_games, "bench": cmd_bench, "export": cmd_export}
+COMMANDS = {"train": cmd_train, "eval": cmd_eval, "games": cmd_games, "settings": cmd_settings,
+            "bench": cmd_bench, "export": cmd_export}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -300,3 +300,30 @@ def settings_table() -> str:
         other = f"`{_format(report[f.name])}`" if f.name in report else ""
         lines.append(f"| `{f.name}` | `{_format(f.default)}` | {other} | {meta['help']}{allowed} |")
     return "\n".join(lines) + "\n"
+
+
+UNITS = {"_frames": "frames", "_steps": "agent steps", "_updates": "updates"}
+
+
+def unit_of(name: str) -> str:
+    """The unit a setting's name ends in: frames, agent steps or updates ('' for the rest)."""
+    return next((unit for suffix, unit in UNITS.items() if name.endswith(suffix)), "")
+
+
+def settings_listing(preset: str = "nature") -> str:
+    """Every setting of `preset` as plain text: name, value (as --set takes it), unit, meaning."""
+    config = make_config(preset)
+    rows = []
+    for f in dataclasses.fields(Config):
+        meta = f.metadata
+        allowed = ""
+        if meta.get("choices"):
+            allowed = f" ({' / '.join(meta['choices'])})"
+        elif meta.get("min") is not None or meta.get("max") is not None:
+            lo = "-inf" if meta.get("min") is None else _format(meta["min"])
+            hi = "inf" if meta.get("max") is None else _format(meta["max"])
+            allowed = f" [{lo}, {hi}]"
+        rows.append((f.name, _format(getattr(config, f.name)), unit_of(f.name), meta["help"] + allowed))
+    widths = [max(len(row[i]) for row in rows) for i in range(3)]
+    head = f"settings of the {preset} preset (change any with --set KEY=VALUE; docs/settings.md has them all)\n"
+    return head + "".join(f"{n:<{widths[0]}}  {v:<{widths[1]}}  {u:<{widths[2]}}  {m}\n" for n, v, u, m in rows)
