@@ -518,3 +518,10 @@ def test_memory_footprint_per_transition():
     mem = ReplayMemory(capacity, 4, (84, 84), history=4, gamma=0.99, n_step=3)
     assert mem.slots_per_stream * mem.num_streams == capacity
     assert 84 * 84 * capacity <= mem.nbytes() <= 7_200 * capacity
+
+
+@pytest.mark.parametrize("capacity, streams, shape", [(10_000, 4, (84, 84)), (10_001, 3, (10, 12)), (64, 1, (84, 84))])
+def test_memory_bytes_predicts_what_the_memory_allocates(capacity, streams, shape):
+    from atari_dqn.replay import memory_bytes
+
+    assert memory_bytes(capacity, streams, shape) == ReplayMemory(capacity, streams, frame_shape=shape).nbytes()

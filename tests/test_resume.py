@@ -316,3 +316,57 @@ def test_a_full_disk_outside_checkpoints_is_one_line_too(tmp_path, capsys, monke
     assert cli.main(["train"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err == [f"atari-dqn: error: No space left on device ({tmp_path / 'train.csv'})"]
+
+
+def test_ctrl_c_says_at_once_that_it_saves_and_a_second_one_is_safe(tmp_path):
+    run = tmp_path / "run"
+    proc = subprocess.Popen(_train_cmd(run), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while not (run / "train.csv").exists() or len(rows(run / "train.csv")) < 3:
+        assert proc.poll() is None and time.monotonic() < deadline
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    time.sleep(0.02)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err
+    assert "SIGINT: stopping at the end of this step and saving a checkpoint" in err
+    assert "SIGINT: still saving the checkpoint" in err and "Traceback" not in err
+    assert f"Resume with: atari-dqn train --resume {run}" in out
+    state, replay, _ = load_run_checkpoint(run)
+    assert replay is not None and state["counters"]["steps"] > 0
+
+
+def test_a_full_disk_while_writing_metrics_names_the_file_and_the_intact_checkpoint(tmp_path, cpu, monkeypatch):
+    import io
+
+    class FullDisk(io.StringIO):
+        def write(self, text):
+            raise OSError(errno.ENOSPC, "No space left on device")  # as Python raises it: no file name
+
+    trainer = Trainer(small_config(), tmp_path, cpu, progress=False, tensorboard=False)
+    trainer.run(until_steps=400)
+    good = trainer.save_checkpoint()
+    for f in trainer.metrics._files.values():
+        f._writer = csv.DictWriter(FullDisk(), fieldnames=f._writer.fieldnames)
+    with pytest.raises(UserError) as error:
+        trainer.run()
+    message = str(error.value)
+    assert "No space left on device" in message and ".csv" in message
+    assert f"the last checkpoint {good} is intact" in message and "--resume" in message
+    assert complete_checkpoints(tmp_path) == [good]
+
+
+def test_a_replay_memory_larger_than_the_free_memory_is_refused_with_the_fix(tmp_path, capsys, monkeypatch):
+    from atari_dqn import cli, train
+
+    monkeypatch.setattr(train, "available_memory_bytes", lambda: 3 * 2**30)
+    code = cli.main(["train", "--game", "catch", "--run-dir", str(tmp_path / "r"), "--no-progress", "--device", "cpu",
+                     "--frames", "400"])  # short, should the check ever let it start
+    out, err = capsys.readouterr()
+    assert code == 2 and len(err.splitlines()) == 1
+    assert "replay memory 1,000,000 transitions (7.06 GB)" in out
+    assert "needs 7.06 GB" in err and "3.22 GB available" in err and "--set replay_capacity_steps=" in err
+    fits = int(err.split("replay_capacity_steps=")[1].split()[0].replace("_", ""))
+    assert 0 < fits and train.memory_bytes(fits, 4) + train.HEADROOM_BYTES <= 3 * 2**30
+    assert not (tmp_path / "r" / "config.json").exists()

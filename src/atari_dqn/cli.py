@@ -149,6 +149,7 @@ def build_parser() -> argparse.ArgumentParser:
 def cmd_train(args: argparse.Namespace) -> int:
     from atari_dqn.config import make_config, parse_overrides
     from atari_dqn.games import display_name, normalize_game
+    from atari_dqn.replay import memory_bytes
     from atari_dqn.train import Trainer
 
     if args.resume is not None:
@@ -179,7 +180,9 @@ def cmd_train(args: argparse.Namespace) -> int:
             _clear_run_dir(run_dir)
         print(f"training {display_name(config.game)} ({config.preset} preset, {config.protocol} protocol) for "
               f"{config.total_frames:,} frames ({config.total_frames // config.action_repeat_frames:,} agent "
-              f"steps) on {device}, {config.num_envs} envs; run directory {run_dir}", flush=True)
+              f"steps) on {device}, {config.num_envs} envs, replay memory {config.replay_capacity_steps:,} transitions "
+              f"({memory_bytes(config.replay_capacity_steps, config.num_envs) / 1e9:.2f} GB); run directory {run_dir}",
+              flush=True)
         return _train(Trainer(config, run_dir, device, progress=not args.no_progress), run_dir)
 
 

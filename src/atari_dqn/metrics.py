@@ -8,7 +8,9 @@ Every row carries `frames`, `steps` and `updates`, so curves can be drawn agains
 
 from __future__ import annotations
 
+import contextlib
 import csv
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +23,7 @@ EVAL_FIELDS = ("frames", "steps", "updates", "episodes", "epsilon", "mean", "std
 
 class _Csv:
     def __init__(self, path: Path, fields: tuple[str, ...], truncate_to: int | None = None) -> None:
+        self.path = path
         # A resume drops the rows written after its checkpoint; a link at `path` is refused.
         self._file = open_append(path, truncate_to)
         new = self._file.tell() == 0
@@ -29,14 +32,24 @@ class _Csv:
             self._writer.writeheader()
 
     def write(self, row: dict[str, Any]) -> None:
-        self._writer.writerow(row)
+        with self._naming_errors():
+            self._writer.writerow(row)
 
     def flush(self) -> None:
-        self._file.flush()
+        with self._naming_errors():
+            self._file.flush()
 
     def offset(self) -> int:
-        self._file.flush()
+        self.flush()
         return self._file.tell()
+
+    @contextlib.contextmanager
+    def _naming_errors(self) -> Iterator[None]:
+        """A failed write (a full disk) says which file it was: Python's error names none."""
+        try:
+            yield
+        except OSError as e:
+            raise OSError(e.errno, e.strerror or str(e), str(self.path)) from None
 
     def close(self) -> None:
         self._file.close()

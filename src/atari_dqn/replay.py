@@ -44,6 +44,13 @@ def min_slots_per_stream(history: int, n_step: int = 1) -> int:
     return history + n_step + 1
 
 
+def memory_bytes(capacity_steps: int, num_streams: int, frame_shape: tuple[int, int] = (84, 84)) -> int:
+    """What a `ReplayMemory(capacity_steps, num_streams, frame_shape)` holds in RAM once filled:
+    per slot one frame, the action (1 byte), the reward (4) and three flags (1 each)."""
+    slots = capacity_steps // num_streams * num_streams
+    return slots * (int(np.prod(frame_shape)) + 1 + 4 + 3) + num_streams * 8
+
+
 class ReplayMemory:
     """Frame-once circular replay memory over K environment streams."""
 

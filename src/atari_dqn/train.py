@@ -13,6 +13,7 @@ import json
 import random
 import shutil
 import signal
+import sys
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -32,7 +33,7 @@ from atari_dqn.games import normalize_game
 from atari_dqn.files import write_text
 from atari_dqn.metrics import MetricsWriter
 from atari_dqn.progress import Progress
-from atari_dqn.replay import Batch, ReplayMemory
+from atari_dqn.replay import Batch, ReplayMemory, memory_bytes
 from atari_dqn.schedules import training_epsilon
 
 MODEL_NAME = "model.safetensors"
@@ -72,7 +73,14 @@ class StopFlag:
         return self
 
     def _handle(self, signum: int, frame: Any) -> None:
-        self.signal_name = signal.Signals(signum).name
+        name = signal.Signals(signum).name
+        if self.signal_name is None:
+            print(f"\n{name}: stopping at the end of this step and saving a checkpoint (replay memory included, "
+                  f"which can take a minute); a second {name} is safe", file=sys.stderr, flush=True)
+        else:
+            print(f"{name}: still saving the checkpoint; the run ends as soon as it is written "
+                  f"(nothing is lost by waiting)", file=sys.stderr, flush=True)
+        self.signal_name = name
 
     def __exit__(self, *exc: Any) -> None:
         for sig, handler in self._previous.items():
@@ -101,6 +109,7 @@ class Trainer:
                 raise UserError(f"{self.run_dir / name} is a symbolic link; atari-dqn does not write through "
                                 f"links (remove it, or start the run again with --force)")
         self.device = device
+        check_memory(config)
         self.protocol = PROTOCOLS[config.protocol]
         self.env = env if env is not None else make_env(config, config.num_envs)
         self.num_envs = self.env.num_envs
@@ -175,6 +184,18 @@ class Trainer:
 
     def run(self, until_steps: int | None = None) -> TrainResult:
         """Train until `total_frames` (or `until_steps` agent steps, or a stop signal)."""
+        try:
+            return self._run(until_steps)
+        except OSError as e:  # a metrics file on a full disk (checkpoint and model errors say more themselves)
+            raise UserError(f"cannot write {e.filename or 'a file of the run'}: {e.strerror or e}; "
+                            f"{self._last_checkpoint()}; free some space, then resume with: "
+                            f"atari-dqn train --resume {self.run_dir}") from None
+
+    def _last_checkpoint(self) -> str:
+        last = checkpoint.complete_checkpoints(self.run_dir)
+        return f"the last checkpoint {last[-1]} is intact" if last else "no checkpoint had been saved yet"
+
+    def _run(self, until_steps: int | None) -> TrainResult:
         c, env, replay, agent, n = self.config, self.env, self.replay, self.agent, self.counters
         total_steps = -(-c.total_frames // c.action_repeat_frames)
         stop_steps = total_steps if until_steps is None else min(until_steps, total_steps)
@@ -454,6 +475,36 @@ class Trainer:
                             f"the checkpoints in {self.run_dir} are intact") from None
         write_text(self.run_dir / "summary.json", json.dumps({
             "frames": self.frames, **self.counters.__dict__, "protocol": self.protocol.to_dict()}, indent=2) + "\n")
+
+
+def available_memory_bytes() -> int | None:
+    """The memory Linux says new allocations can get without swapping (MemAvailable); None elsewhere."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+HEADROOM_BYTES = 2**30  # the networks, the envs and Python itself, beside the replay memory
+
+
+def check_memory(config: Config) -> None:
+    """Refuse a replay memory this machine cannot hold: numpy reserves it lazily, so without this
+    a run would start and be killed hours later, when the memory fills up."""
+    need = memory_bytes(config.replay_capacity_steps, config.num_envs)
+    available = available_memory_bytes()
+    if available is None or need + HEADROOM_BYTES <= available:
+        return
+    per_transition = memory_bytes(10**6, 1) / 10**6
+    fits = int(max(0, available - HEADROOM_BYTES) * 0.9 / per_transition) // 10_000 * 10_000
+    fix = (f"--set replay_capacity_steps={fits:_} fits (the paper's is 1_000_000)" if fits >= 10_000
+           else "this machine cannot hold a useful replay memory")
+    raise UserError(f"the replay memory of {config.replay_capacity_steps:,} transitions needs {need / 1e9:.2f} GB "
+                    f"and this machine has {available / 1e9:.2f} GB available; free memory, or: {fix}")
 
 
 def check_state(state: Any, config: Config, source: Path | None, num_actions: int | None = None, *,
