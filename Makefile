@@ -1,14 +1,21 @@
-# Two commands do all the set-up: `make train` and `make test`.
+# Two commands do all the set-up: `make train` and `make test`. The others run the installed tool.
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 GAME ?= DemonAttack
 ARGS ?=
+RUN ?= runs/$(GAME)-nature-seed0
+# Where PyTorch comes from. Empty: the package index pip is configured with. On a machine without a
+# GPU, TORCH_INDEX=https://download.pytorch.org/whl/cpu takes PyTorch's small CPU-only wheel instead
+# of the multi-GB CUDA one.
+TORCH_INDEX ?=
 
-.PHONY: install train test clean
+.PHONY: install train resume eval tensorboard test clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
+	$(if $(TORCH_INDEX),$(BIN)/pip install --quiet --disable-pip-version-check --index-url $(TORCH_INDEX) \
+		"$$(sed -n 's/^ *"\(torch==[^"]*\)".*/\1/p' pyproject.toml)")
 	$(BIN)/pip install --quiet --disable-pip-version-check -e '.[test]'
 	touch $@
 
@@ -17,6 +24,15 @@ install: $(VENV)/.installed
 # --resume takes the game from the run itself, so GAME is passed only to new runs.
 train: install
 	$(BIN)/atari-dqn train $(if $(findstring --resume,$(ARGS)),,--game $(GAME)) $(ARGS)
+
+resume: install
+	$(BIN)/atari-dqn train --resume $(RUN) $(ARGS)
+
+eval: install
+	$(BIN)/atari-dqn eval $(RUN) $(ARGS)
+
+tensorboard: install
+	$(BIN)/tensorboard --logdir $(dir $(RUN))
 
 test: install
 	$(BIN)/python -m pytest -q

@@ -2,10 +2,10 @@
 
 The memory is filled with real DemonAttack frames (20,000 collected by random play, cycled), so
 its compression is that of real frames. Needs about 15 GB of memory and as much free disk as the
-compressed file. Usage: python scripts/measure_checkpoint.py [capacity] [work_dir]
+compressed file. Usage: python scripts/measure_checkpoint.py [--capacity N] [--work-dir DIR]
 """
 
-import sys
+import argparse
 import tempfile
 import time
 from pathlib import Path
@@ -21,8 +21,12 @@ from atari_dqn.train import Trainer
 
 
 def main() -> None:
-    capacity = int(sys.argv[1]) if len(sys.argv) > 1 else 1_000_000
-    work = Path(sys.argv[2]) if len(sys.argv) > 2 else Path(tempfile.mkdtemp())
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--capacity", type=int, default=1_000_000, help="replay transitions (default 1,000,000)")
+    parser.add_argument("--work-dir", type=Path, help="where the checkpoint is written (default: a new temp dir)")
+    args = parser.parse_args()
+    capacity = args.capacity
+    work = args.work_dir or Path(tempfile.mkdtemp())
     config = make_config("nature", {"game": "demon_attack", "replay_capacity_steps": capacity,
                                     "replay_start_steps": 1_000})
     k = config.num_envs

@@ -19,6 +19,7 @@ from safetensors.torch import save_file
 import atari_dqn
 import atari_dqn.bench
 import atari_dqn.evaluate
+import atari_dqn.api
 import atari_dqn.train
 from atari_dqn.checkpoint import MODEL_FORMAT
 from atari_dqn.cli import main
@@ -35,7 +36,7 @@ def _refuse(*args, **kwargs):
 
 @pytest.fixture(autouse=True)
 def no_real_work(monkeypatch, tmp_path):
-    monkeypatch.setattr(atari_dqn.train, "Trainer", _refuse)
+    monkeypatch.setattr(atari_dqn.api, "Trainer", _refuse)
     monkeypatch.setattr(atari_dqn.evaluate, "evaluate", _refuse)
     monkeypatch.setattr(atari_dqn.bench, "run_bench", _refuse)
     monkeypatch.chdir(tmp_path)  # the default run directory runs/... lands here
@@ -231,11 +232,13 @@ def recorded(monkeypatch):
     """Replace Trainer by a stand-in that records the config and stops before any work."""
     seen = {}
 
-    def trainer(config, run_dir, device, progress=True):
+    def trainer(config, run_dir, device, progress=True, tensorboard=True):
         seen.update(config=config, run_dir=run_dir, device=device, progress=progress)
         raise _Recorded
 
-    monkeypatch.setattr(atari_dqn.train, "Trainer", trainer)
+    import atari_dqn.api
+
+    monkeypatch.setattr(atari_dqn.api, "Trainer", trainer)
     return seen
 
 

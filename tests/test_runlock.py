@@ -8,6 +8,7 @@ import sys
 import pytest
 
 import atari_dqn
+import atari_dqn.api
 import atari_dqn.train
 from atari_dqn.cli import main
 from atari_dqn.errors import UserError
@@ -57,7 +58,7 @@ def holder(tmp_path, cli_env):
 @pytest.mark.parametrize("extra", [["--force"], []])
 def test_train_refuses_a_run_directory_in_use_and_touches_nothing(holder, monkeypatch, capsys, extra):
     run, proc = holder
-    monkeypatch.setattr(atari_dqn.train, "Trainer", lambda *a, **k: pytest.fail("started a second run"))
+    monkeypatch.setattr(atari_dqn.api, "Trainer", lambda *a, **k: pytest.fail("started a second run"))
     assert main(["train", "--game", "catch", "--device", "cpu", "--run-dir", str(run), *extra]) == 2
     err = capsys.readouterr().err
     assert f"in use by another atari-dqn process (pid {proc.pid})" in err and len(err.splitlines()) == 1
@@ -76,10 +77,10 @@ def test_a_killed_holder_leaves_no_stale_lock(holder, monkeypatch):
     proc.wait()
     assert (run / LOCK_NAME).exists()  # the pid file stays behind; the lock does not
 
-    def trainer(config, run_dir, device, progress=True):
+    def trainer(config, run_dir, device, progress=True, tensorboard=True):
         raise _Recorded
 
-    monkeypatch.setattr(atari_dqn.train, "Trainer", trainer)
+    monkeypatch.setattr(atari_dqn.api, "Trainer", trainer)
     with pytest.raises(_Recorded):
         main(["train", "--game", "catch", "--device", "cpu", "--run-dir", str(run), "--force"])
     assert not (run / "train.csv").exists() and not (run / "checkpoints").exists()
@@ -112,10 +113,10 @@ def test_force_removes_a_linked_checkpoints_dir_as_a_link_and_keeps_its_target(t
     (run / "checkpoints").symlink_to(elsewhere)
     (run / "config.json").write_text("{}")
 
-    def trainer(config, run_dir, device, progress=True):
+    def trainer(config, run_dir, device, progress=True, tensorboard=True):
         raise _Recorded
 
-    monkeypatch.setattr(atari_dqn.train, "Trainer", trainer)
+    monkeypatch.setattr(atari_dqn.api, "Trainer", trainer)
     with pytest.raises(_Recorded):
         main(["train", "--game", "catch", "--device", "cpu", "--run-dir", str(run), "--force"])
     assert not (run / "checkpoints").exists() and (elsewhere / "000000001000000").is_dir()
@@ -131,7 +132,7 @@ def test_force_refuses_when_the_old_run_cannot_be_removed(tmp_path, monkeypatch,
         raise PermissionError(13, "Permission denied", str(path))
 
     monkeypatch.setattr(shutil, "rmtree", failing_rmtree)
-    monkeypatch.setattr(atari_dqn.train, "Trainer", lambda *a, **k: pytest.fail("started over a partly removed run"))
+    monkeypatch.setattr(atari_dqn.api, "Trainer", lambda *a, **k: pytest.fail("started over a partly removed run"))
     assert main(["train", "--game", "catch", "--device", "cpu", "--run-dir", str(run), "--force"]) == 2
     err = capsys.readouterr().err
     assert "cannot remove" in err and "checkpoints" in err and len(err.splitlines()) == 1

@@ -9,13 +9,11 @@ import argparse
 import json
 import math
 import sys
-from dataclasses import dataclass
 from collections.abc import Callable
 from pathlib import Path
 from typing import NoReturn
 
 from atari_dqn.errors import UserError
-from atari_dqn.runlock import LOCK_NAME, RunLock
 
 EXIT_USAGE = 2
 
@@ -29,13 +27,9 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _device(name: str):
-    import torch
+    from atari_dqn.api import resolve_device
 
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name == "cuda" and not torch.cuda.is_available():
-        raise UserError("--device cuda: no CUDA GPU is available on this machine (use --device cpu or auto)")
-    return torch.device(name)
+    return resolve_device(name)
 
 
 def _positive_count(text: str) -> int:
@@ -147,15 +141,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from atari_dqn.config import make_config, parse_overrides
-    from atari_dqn.games import display_name, normalize_game
-    from atari_dqn.replay import memory_bytes
-    from atari_dqn.train import Trainer
+    from atari_dqn import api
+    from atari_dqn.config import parse_overrides
 
     if args.resume is not None:
         return _resume(args)
     overrides = parse_overrides(args.overrides)
-    overrides["game"] = normalize_game("DemonAttack" if args.game is None else args.game)
+    overrides["game"] = "DemonAttack" if args.game is None else args.game
     overrides["seed"] = 0 if args.seed is None else args.seed
     for flag, key, value in (("--frames", "total_frames", args.frames), ("--envs", "num_envs", args.envs)):
         if value is None:
@@ -163,41 +155,15 @@ def cmd_train(args: argparse.Namespace) -> int:
         if key in overrides and overrides[key] != value:
             raise UserError(f"{flag} {value:,} and --set {key}={overrides[key]:,} disagree; give one of them")
         overrides[key] = value
-    config = make_config("nature" if args.preset is None else args.preset, overrides)
+    config = api.make_config("nature" if args.preset is None else args.preset, **overrides)
     device = _device(args.device)
-    run_dir = args.run_dir or Path("runs") / f"{display_name(config.game)}-{config.preset}-seed{config.seed}"
-    if run_dir.exists() and not run_dir.is_dir():
-        raise UserError(f"--run-dir {run_dir} is a file, not a directory")
-    created = not run_dir.exists()
-    try:
-        run_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise UserError(f"cannot create run directory {run_dir}: {e.strerror}") from None
-    with RunLock(run_dir):  # refuses while another process trains here
-        if not created and any(p.name != LOCK_NAME for p in run_dir.iterdir()):
-            if not args.force:
-                raise UserError(_existing_run_message(run_dir))
-            _clear_run_dir(run_dir)
-        print(f"training {display_name(config.game)} ({config.preset} preset, {config.protocol} protocol) for "
-              f"{config.total_frames:,} frames ({config.total_frames // config.action_repeat_frames:,} agent "
-              f"steps) on {device}, {config.num_envs} envs, replay memory {config.replay_capacity_steps:,} transitions "
-              f"({memory_bytes(config.replay_capacity_steps, config.num_envs) / 1e9:.2f} GB); run directory {run_dir}",
-              flush=True)
-        return _train(Trainer(config, run_dir, device, progress=not args.no_progress), run_dir)
-
-
-def _existing_run_message(run_dir: Path) -> str:
-    from atari_dqn.checkpoint import complete_checkpoints
-
-    if complete_checkpoints(run_dir):
-        return (f"run directory {run_dir} already exists; continue it with --resume {run_dir}, "
-                f"or pass --force to start it again from scratch")
-    return (f"run directory {run_dir} holds a run that saved no checkpoint (it cannot be resumed); "
-            f"pass --force to start it again from scratch, or choose another --run-dir")
+    run_dir = args.run_dir or api.default_run_dir(config)
+    return _done(api.train(config, run_dir, device=device, force=args.force, progress=not args.no_progress,
+                           log=lambda line: print(line, flush=True)))
 
 
 def _resume(args: argparse.Namespace) -> int:
-    from atari_dqn.train import Trainer
+    from atari_dqn import api
 
     given = [flag for flag, value in (("--game", args.game), ("--preset", args.preset), ("--seed", args.seed),
                                       ("--envs", args.envs), ("--run-dir", args.run_dir), ("--set", args.overrides),
@@ -205,104 +171,15 @@ def _resume(args: argparse.Namespace) -> int:
     if given:
         raise UserError(f"--resume continues a run with its own settings; drop {', '.join(given)} "
                         f"(only --frames, --device and --no-progress may be given)")
-    run_dir: Path = args.resume
-    if not run_dir.is_dir():
-        raise UserError(f"--resume {run_dir}: no such run directory")
-    device = _device(args.device)
-    with RunLock(run_dir):
-        trainer = Trainer.resume(run_dir, device, total_frames=args.frames, progress=not args.no_progress)
-        return _train(trainer, run_dir)
+    return _done(api.resume(args.resume, total_frames=args.frames, device=_device(args.device),
+                            progress=not args.no_progress))
 
 
-def _train(trainer, run_dir: Path) -> int:
-    result = trainer.run()
+def _done(result) -> int:
     if not result.stopped_early:
         print(f"done: {result.frames:,} frames, {result.updates:,} updates, {result.episodes:,} episodes; "
-              f"model in {run_dir / 'model.safetensors'}", flush=True)
+              f"model in {result.run_dir / 'model.safetensors'}", flush=True)
     return 0
-
-
-def _clear_run_dir(run_dir: Path) -> None:
-    """--force: remove what an earlier run left (only the files a run writes), completely or not at all
-    started: a file that cannot be removed ends the command before the new run writes anything."""
-    import shutil
-
-    from atari_dqn.checkpoint import CHECKPOINTS_DIR
-
-    names = ["config.json", "episodes.csv", "train.csv", "evals.csv", "summary.json", "model.safetensors",
-             CHECKPOINTS_DIR, "tensorboard"]
-    paths = [run_dir / name for name in names] + sorted(run_dir.glob("eval-*.json"))
-    for path in paths:
-        try:
-            if path.is_symlink() or path.is_file():
-                path.unlink()  # a link goes, never what it points to
-            elif path.is_dir():
-                shutil.rmtree(path)
-        except OSError as e:
-            raise UserError(f"--force: cannot remove {path}: {e.strerror or e}; the old run is not fully "
-                            f"removed, so no new run was started in {run_dir}") from None
-
-
-@dataclass
-class _Weights:
-    """A Q-network's weights with what they are: where they came from and how long they trained."""
-
-    tensors: dict
-    config: object
-    num_actions: int
-    source: Path
-    frames: int | None
-    updates: int | None
-    note: str | None = None
-
-
-def _from_checkpoint(state: dict, directory: Path) -> _Weights:
-    from atari_dqn.checkpoint import STATE_FILE
-    from atari_dqn.config import config_from_dict
-    from atari_dqn.train import check_state
-
-    source = directory / STATE_FILE
-    try:
-        config = config_from_dict(state["config"], older_versions=True)
-    except (KeyError, TypeError, ValueError) as e:
-        raise UserError(f"{source} does not hold a usable atari-dqn training config ({e})") from None
-    except UserError as e:
-        raise UserError(f"{source}: {e}") from None
-    check_state(state, config, source, weights_only=True)
-    return _Weights(state["agent"]["online"], config, state["num_actions"], directory,
-                    state["counters"]["steps"] * config.action_repeat_frames, state["counters"]["updates"])
-
-
-def _load_weights(path: Path) -> _Weights:
-    """The weights of a model file, of one checkpoint folder, or of a run directory: its
-    model.safetensors, unless the run's newest checkpoint is newer (a resumed run killed with -9)."""
-    from atari_dqn.checkpoint import (STATE_FILE, complete_checkpoints, load_checkpoint, load_model,
-                                      load_run_checkpoint, model_training, verify_checkpoint_dir)
-    from atari_dqn.train import MODEL_NAME
-
-    if path.is_dir() and (path / STATE_FILE).is_file():
-        verify_checkpoint_dir(path)
-        return _from_checkpoint(load_checkpoint(path / STATE_FILE), path)
-    if path.is_dir():
-        model, checkpoints = path / MODEL_NAME, complete_checkpoints(path)
-        newest = int(checkpoints[-1].name) if checkpoints and checkpoints[-1].name.isdigit() else None
-        if model.exists():
-            frames, updates = model_training(model)
-            if newest is None or frames is None or frames >= newest:
-                return _Weights(*load_model(model), model, frames, updates)
-            note = (f"the newest checkpoint ({newest:,} frames) is newer than {MODEL_NAME} ({frames:,} frames): "
-                    f"the run went on after the model was written, so the checkpoint is evaluated")
-        elif checkpoints:
-            note = f"no {MODEL_NAME} yet: the newest checkpoint is evaluated"
-        else:
-            raise UserError(f"{path} holds neither {MODEL_NAME} nor a checkpoint")
-        state, _, directory = load_run_checkpoint(path, warn=lambda m: print(m, file=sys.stderr))
-        weights = _from_checkpoint(state, directory)
-        weights.note = note
-        return weights
-    if path.exists():
-        return _Weights(*load_model(path), path, *model_training(path))
-    raise UserError(f"no run directory or model file at {path}")
 
 
 def _check_writable(path: Path) -> None:
@@ -323,41 +200,26 @@ def eval_path(path: Path, protocol: str, epsilon: float, episodes: int, seed: in
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    import torch
-
-    from atari_dqn.evaluate import evaluate
+    from atari_dqn import api
     from atari_dqn.files import write_text
-    from atari_dqn.games import display_name, normalize_game
-    from atari_dqn.networks import QNetwork, use_bf16
+    from atari_dqn.games import display_name
     from atari_dqn.scores import comparison, comparison_lines
 
     path: Path = args.run
-    weights = _load_weights(path)
-    tensors, config, num_actions = weights.tensors, weights.config, weights.num_actions
-    try:  # a model of a game this ale-py does not ship: one line, not a crash
-        config = config.replace(game=normalize_game(config.game))
-    except UserError as e:
-        raise UserError(f"{weights.source}: {e}") from None
-    device = _device(args.device)
-    network = QNetwork(num_actions, config.history_frames, bf16=use_bf16(config.precision, device))
-    try:
-        network.load_state_dict(tensors)
-    except (RuntimeError, TypeError, AttributeError, KeyError, ValueError):
-        raise UserError(f"{weights.source}: the weights do not fit a Nature Q-network with {num_actions} actions") from None
-    network.to(device)
+    policy = api.load_policy(path, device=_device(args.device))
+    config = policy.config
     episodes = args.episodes or config.eval_episodes
     epsilon = config.eval_epsilon if args.epsilon is None else args.epsilon
     out_path = args.out or eval_path(path, args.protocol or config.protocol, epsilon, episodes, args.seed)
     _check_writable(out_path)
-    result = evaluate(network, config, episodes=episodes, epsilon=epsilon, seed=args.seed,
-                      protocol=args.protocol, device=device)
-    name = display_name(config.game)
-    trained = ", ".join(f"{v:,} {unit}" for v, unit in ((weights.frames, "frames"), (weights.updates, "updates"))
+    result = api.evaluate(policy, episodes=episodes, epsilon=epsilon, seed=args.seed, protocol=args.protocol)
+    trained = ", ".join(f"{v:,} {unit}" for v, unit in ((policy.frames, "frames"), (policy.updates, "updates"))
                         if v is not None) or "training length not recorded"
-    print(f"weights: {weights.source} ({trained})")
-    if weights.note:
-        print(f"  ({weights.note})")
-    print(f"{name}: {episodes} episodes, epsilon {epsilon}, protocol {result.protocol['name']}, seed {args.seed}")
+    print(f"weights: {policy.source} ({trained})")
+    if policy.note:
+        print(f"  ({policy.note})")
+    print(f"{display_name(config.game)}: {episodes} episodes, epsilon {epsilon}, protocol {result.protocol['name']}, "
+          f"seed {args.seed}")
     for i, (score, length) in enumerate(zip(result.scores, result.lengths_frames), 1):
         print(f"  episode {i:3d}: score {score:10.1f}  ({length:,} frames)")
     print(f"mean {result.mean:.1f} ± {result.std:.1f}")
@@ -366,8 +228,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     try:
         write_text(out_path, json.dumps({
             **result.to_dict(),
-            "weights": {"path": str(weights.source), "frames": weights.frames, "updates": weights.updates,
-                        "note": weights.note},
+            "weights": {"path": str(policy.source), "frames": policy.frames, "updates": policy.updates,
+                        "note": policy.note},
             "comparison": comparison(result.mean, config.game)}, indent=2) + "\n")
     except OSError as e:
         raise UserError(f"cannot write {out_path}: {e.strerror}") from None
@@ -404,14 +266,14 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
+    from atari_dqn.api import _load_weights
     from atari_dqn.checkpoint import save_weights
 
     if not args.run.is_dir():
         raise UserError(f"export: {args.run} is not a run directory")
-    weights = _load_weights(args.run)
-    tensors, config, num_actions = weights.tensors, weights.config, weights.num_actions
+    tensors, config, num_actions, _, frames, updates, _ = _load_weights(args.run)
     try:
-        save_weights(args.out, tensors, config, num_actions, frames=weights.frames, updates=weights.updates)
+        save_weights(args.out, tensors, config, num_actions, frames=frames, updates=updates)
     except OSError as e:
         raise UserError(f"cannot write {args.out}: {e.strerror or e}") from None
     print(f"wrote {args.out} ({num_actions} actions, {config.game}); evaluate it with: atari-dqn eval {args.out}")
