@@ -49,3 +49,28 @@ def test_make_train_resume_runs_as_the_readme_shows():
     line = _make_train_command("ARGS=--resume runs/DemonAttack-nature-seed0")
     assert line.endswith("atari-dqn train  --resume runs/DemonAttack-nature-seed0") and "--game" not in line
     assert "--game Pong --frames 10M" in _make_train_command("GAME=Pong", "ARGS=--frames 10M")
+
+
+def test_license_and_citation_agree_with_the_package():
+    import re
+
+    import atari_dqn
+
+    pyproject = (ROOT / "pyproject.toml").read_text()
+    version = re.search(r'^version = "([^"]+)"', pyproject, flags=re.M).group(1)
+    assert 'license = { text = "MIT" }' in pyproject and (ROOT / "LICENSE").read_text().startswith("MIT License")
+    citation = (ROOT / "CITATION.cff").read_text()
+    assert f"\nversion: {version}\n" in citation and version == atari_dqn.__version__
+    assert "license: MIT" in citation and "doi: 10.1038/nature14236" in citation
+
+
+def test_the_report_preset_cites_the_student_report_by_its_title():
+    from atari_dqn.cli import build_parser
+    from atari_dqn.config import REPORT_TITLE
+
+    assert f'title: "{REPORT_TITLE}"' in (ROOT / "CITATION.cff").read_text()
+    deviations = " ".join((ROOT / "docs" / "deviations.md").read_text().split())
+    assert REPORT_TITLE in deviations and "student report" in deviations
+    train = next(a for a in build_parser()._actions if a.dest == "command").choices["train"]
+    (preset,) = [a for a in train._actions if a.dest == "preset"]
+    assert "student report" in preset.help and REPORT_TITLE.split(":")[0] in preset.help

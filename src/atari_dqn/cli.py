@@ -96,7 +96,8 @@ def build_parser() -> argparse.ArgumentParser:
                        epilog="Every setting, with its default and unit: 'atari-dqn settings' or docs/settings.md; "
                               "change any with --set KEY=VALUE.")
     p.add_argument("--game", help="any ALE game, e.g. DemonAttack, pong, ALE/Breakout-v5 (default DemonAttack)")
-    p.add_argument("--preset", help="nature (Extended Data Table 1, the default) or report (the DemonAttack report)")
+    p.add_argument("--preset", help="nature (Mnih et al. 2015, Extended Data Table 1; default nature) or report "
+                                    "(the student report 'Playing ATARI with Reinforcement Learning' on DemonAttack)")
     p.add_argument("--frames", type=_frame_count,
                    help="training length in emulator frames, e.g. 10M (default: the paper's 200M)")
     p.add_argument("--seed", type=_seed, help="seed of every random number generator of the run (default 0)")

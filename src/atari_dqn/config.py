@@ -114,6 +114,13 @@ class Config:
         return dataclasses.replace(self, **changes)
 
 
+# What the `report` preset follows: a student report, not a paper (docs/deviations.md lists its choices).
+REPORT_TITLE = ("Playing ATARI with Reinforcement Learning: Comprehensive Analysis and Implementation of a "
+                "Pioneering Research Paper in Deep Reinforcement Learning")
+REPORT_CITATION = (f"L. Tonelli, F. Scaffidi Muta, V. Todorova and F. Kulka, \"{REPORT_TITLE}\", a student report "
+                   f"of the Hephaestus Applied Artificial Intelligence Association (undated; its newest reference "
+                   f"is from 2022)")
+
 # The DemonAttack report's deviations from the Nature table (see docs/deviations.md).
 PRESETS: dict[str, dict[str, Any]] = {
     "nature": {},
