@@ -1,0 +1,199 @@
+"""Every command the README and the docs show runs as shown, at a tiny budget.
+
+The commands are read from the pages themselves: each line of a shell block (after `$ ` where
+the block shows prompts), and each `make ...` written inline. They run in order, in one fresh
+directory, as a user would type them, with only the budget cut: a training run gets `--frames
+800` (a resume 800 more), `eval` one episode, `bench` a fifth of a second per measurement. A
+`make` line runs the command `make -n` prints for it. Where a page shows the error a command
+gives, it must give exactly that line. A run directory a command names that no earlier command
+made (the README's 2M-frame example run) is first trained at the tiny budget.
+
+Commands that are not the tool's are checked for what they are: `make test` is this suite,
+`. .venv/bin/activate` must exist, `tensorboard` must start, an install command must name the
+index it promises, and the measurement scripts must answer `--help`. Inline `atari-dqn ...` in
+the prose must parse with the real parser.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PAGES = ["README.md", *sorted(str(p.relative_to(ROOT)) for p in (ROOT / "docs").glob("*.md"))]
+TINY_FRAMES = 800
+PLACEHOLDERS = {"NAME": "DemonAttack-nature-seed0", "KEY=VALUE": "batch_size=32", "FILE": "out.json"}
+
+
+def shown_commands(page: str) -> list[tuple[str, str | None]]:
+    """(command, the error line the page shows for it or None), in page order."""
+    text = (ROOT / page).read_text()
+    found: list[tuple[int, int, str, str | None]] = []  # (where the block starts, line in it, ...)
+    for match in re.finditer(r"```(\w*)\n(.*?)```", text, flags=re.S):
+        if match.group(1) not in ("", "sh", "shell", "console", "bash"):
+            continue
+        lines = match.group(2).splitlines()
+        prompted = any(line.startswith("$ ") for line in lines)
+        for i, line in enumerate(lines):
+            if prompted and not line.startswith("$ "):
+                continue
+            command = re.split(r"\s+#", line.removeprefix("$ "), maxsplit=1)[0].strip()
+            after = lines[i + 1] if prompted and i + 1 < len(lines) else ""
+            if command:
+                found.append((match.start(), i, command, after if after.startswith("atari-dqn: error:") else None))
+    prose = re.sub(r"```.*?```", lambda m: " " * len(m.group(0)), text, flags=re.S)
+    for match in re.finditer(r"`(make [^`]+)`", prose):
+        found.append((match.start(), 0, match.group(1), None))
+    return [(command, error) for _, _, command, error in sorted(found, key=lambda f: f[:2])]
+
+
+def _make_expansion(argv: list[str]) -> list[str]:
+    out = subprocess.run(["make", "-n", "-C", str(ROOT), *argv[1:]], capture_output=True, text=True, check=True)
+    return [line for line in out.stdout.splitlines() if line.strip() and not line.startswith("make")]
+
+
+class Session:
+    """One fresh directory in which the pages' commands run one after another."""
+
+    def __init__(self, cwd: Path, env: dict[str, str]) -> None:
+        self.cwd, self.env = cwd, env
+        self.frames: dict[str, int] = {}  # run directory -> frames it has trained
+        self.log: list[str] = []
+
+    def tool(self, args: list[str], expect_error: str | None = None) -> None:
+        args = self._budget(args)
+        proc = subprocess.run([sys.executable, "-m", "atari_dqn.cli", *args], cwd=self.cwd, env=self.env,
+                              capture_output=True, text=True, timeout=600)
+        self.log.append(f"atari-dqn {shlex.join(args)} -> {proc.returncode}")
+        if expect_error is not None:
+            assert proc.returncode == 2 and proc.stderr.strip() == expect_error, (args, proc.stderr)
+            return
+        assert proc.returncode == 0, f"atari-dqn {shlex.join(args)} failed:\n{proc.stderr[-2000:]}"
+        started = re.search(r"run directory (\S+)$", proc.stdout.splitlines()[0]) if proc.stdout else None
+        if args[0] == "train" and "--resume" not in args and started:
+            self.frames[started.group(1)] = TINY_FRAMES
+
+    def _budget(self, args: list[str]) -> list[str]:
+        command = args[0]
+        if command == "train" and "--resume" in args:
+            run = args[args.index("--resume") + 1]
+            self._ensure_run(run)
+            self.frames[run] += TINY_FRAMES
+            return args + ["--frames", str(self.frames[run]), "--no-progress"]
+        if command == "train":
+            self._fresh(args)
+            return args + ["--frames", str(TINY_FRAMES), "--no-progress"]
+        if command in ("eval", "export"):
+            if not args[1].endswith(".safetensors"):
+                self._ensure_run(args[1])
+            return args + (["--episodes", "1"] if command == "eval" else [])
+        if command == "bench":
+            return args + ["--seconds", "0.2"]
+        return args
+
+    def _fresh(self, args: list[str]) -> None:
+        """A new run starts in a fresh directory: one an earlier command of the pages made is removed."""
+        import shutil
+
+        from atari_dqn import api
+        from atari_dqn.cli import build_parser
+        from atari_dqn.errors import UserError
+
+        try:
+            parsed = build_parser().parse_args(["train", *args[1:]])
+            config = api.make_config(parsed.preset or "nature", game=parsed.game or "DemonAttack",
+                                     seed=parsed.seed or 0)
+        except UserError:
+            return  # a command the page shows failing
+        run = str(parsed.run_dir or api.default_run_dir(config))
+        if (self.cwd / run).exists() and not parsed.force:
+            shutil.rmtree(self.cwd / run)
+            self.frames.pop(run, None)
+
+    def _ensure_run(self, run: str) -> None:
+        """A run the page refers to but no earlier command made: train it at the tiny budget first."""
+        if run not in self.frames and not (self.cwd / run).exists():
+            self.tool(["train", "--game", "DemonAttack", "--run-dir", run])
+            self.frames[run] = TINY_FRAMES
+
+    def run(self, command: str, expect_error: str | None) -> None:
+        argv = shlex.split(command)
+        if argv[0] == "atari-dqn":
+            self.tool(argv[1:], expect_error)
+        elif argv[0] == "make":
+            self._make(argv)
+        elif argv[:2] == [".", ".venv/bin/activate"]:
+            assert (Path(sys.prefix) / "bin" / "activate").is_file() or (ROOT / ".venv/bin/activate").is_file()
+            self.log.append(f"{command} -> exists")
+        elif argv[0] == "pip":
+            assert "--index-url" in argv, command
+            self.log.append(f"{command} -> not run (no network here), names its index")
+        else:
+            pytest.fail(f"the docs show a command this test does not know how to run: {command!r}")
+
+    def _make(self, argv: list[str]) -> None:
+        target = next((a for a in argv[1:] if "=" not in a), "all")
+        lines = _make_expansion(argv)
+        if target == "test":
+            assert any("pytest" in line for line in lines)
+            self.log.append("make test -> this suite")
+            return
+        if target == "install":
+            index = next(a.split("=", 1)[1] for a in argv if a.startswith("TORCH_INDEX="))
+            pip = [line for line in lines if "--index-url" in line]
+            assert pip and index in pip[0], lines
+            torch_pin = subprocess.run(["sh", "-c", "echo " + pip[0].split("--index-url " + index)[1].strip()],
+                                       cwd=ROOT, capture_output=True, text=True).stdout.strip()
+            assert torch_pin.startswith("torch=="), torch_pin
+            self.log.append(f"{shlex.join(argv)} -> pip install {torch_pin} --index-url {index} (not run)")
+            return
+        tool = [line for line in lines if "/atari-dqn " in line or "/tensorboard " in line]
+        assert len(tool) == 1, (argv, lines)
+        words = shlex.split(tool[0])
+        if words[0].endswith("/tensorboard"):
+            assert words[1] == "--logdir", words
+            exe = Path(sys.executable).with_name("tensorboard")
+            proc = subprocess.run([str(exe), "--version"], capture_output=True, text=True, timeout=120)
+            assert proc.returncode == 0, proc.stderr
+            self.log.append(f"{shlex.join(argv)} -> tensorboard {proc.stdout.strip()} --logdir {words[2]}")
+            return
+        self.tool(words[1:])
+
+
+@pytest.mark.parametrize("page", PAGES)
+def test_every_command_the_page_shows_runs_as_shown(page, tmp_path, cli_env):
+    commands = shown_commands(page)
+    if page == "README.md":  # the page that must show them; a change that drops them should fail here
+        assert {"make train", "make test", "atari-dqn train", "atari-dqn eval"} <= \
+               {" ".join(c.split()[:2]) for c, _ in commands}, commands
+    session = Session(tmp_path, {**cli_env, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{cli_env['PATH']}"})
+    for command, error in commands:
+        session.run(command, error)
+    print("\n".join(session.log))
+
+
+def test_commands_written_in_the_prose_parse_with_the_real_parser():
+    from atari_dqn.cli import build_parser
+
+    parser = build_parser()
+    for page in PAGES:
+        prose = re.sub(r"```.*?```", "", (ROOT / page).read_text(), flags=re.S)
+        for command in re.findall(r"`atari-dqn ([^`]+)`", prose):
+            words = [PLACEHOLDERS.get(w, w) for w in shlex.split(command)]
+            if words[0] in ("train", "eval", "export") and len(words) == 1 and words[0] != "train":
+                continue  # the name of a subcommand in a sentence ("`atari-dqn eval`'s output")
+            parser.parse_args(words)  # a usage error raises UserError and fails the test
+
+
+def test_the_scripts_the_docs_name_answer_help(cli_env):
+    for page in PAGES:
+        for script in re.findall(r"`python (scripts/[\w.]+\.py)", (ROOT / page).read_text()):
+            proc = subprocess.run([sys.executable, str(ROOT / script), "--help"], env=cli_env,
+                                  capture_output=True, text=True, timeout=120)
+            assert proc.returncode == 0 and "usage" in proc.stdout, (script, proc.stderr[-500:])
