@@ -54,7 +54,9 @@ def shown_commands(page: str) -> list[tuple[str, str | None]]:
 
 
 def _make_expansion(argv: list[str]) -> list[str]:
-    out = subprocess.run(["make", "-n", "-C", str(ROOT), *argv[1:]], capture_output=True, text=True, check=True)
+    always = ["-B"] if "install" in argv else []  # what `make install` runs, even where it is up to date
+    out = subprocess.run(["make", "-n", *always, "-C", str(ROOT), *argv[1:]], capture_output=True, text=True,
+                         check=True)
     return [line for line in out.stdout.splitlines() if line.strip() and not line.startswith("make")]
 
 

@@ -370,3 +370,18 @@ def test_a_replay_memory_larger_than_the_free_memory_is_refused_with_the_fix(tmp
     fits = int(err.split("replay_capacity_steps=")[1].split()[0].replace("_", ""))
     assert 0 < fits and train.memory_bytes(fits, 4) + train.HEADROOM_BYTES <= 3 * 2**30
     assert not (tmp_path / "r" / "config.json").exists()
+
+
+def test_a_resume_that_is_refused_leaves_the_run_s_files_as_they_were(tmp_path, cpu):
+    trainer = Trainer(small_config(), tmp_path, cpu, progress=False, tensorboard=False)
+    trainer.run(until_steps=400)
+    state = trainer.state_dict()
+    state["episodes"]["obs"] = state["episodes"]["obs"] ^ 1  # no replay of the episodes can end there
+    directory = checkpoint.save_run_checkpoint(tmp_path, 1_600, state, None, keep=3)
+    trainer.run(until_steps=800)  # rows past the checkpoint, as a run killed later leaves them
+    trainer.metrics.close()
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir() if p.is_file()}
+    with pytest.raises(UserError, match="could not be brought back"):
+        Trainer.resume(tmp_path, cpu, progress=False, tensorboard=False)
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir() if p.is_file()} == before
+    assert directory.is_dir()

@@ -112,6 +112,16 @@ class Trainer:
         check_memory(config)
         self.protocol = PROTOCOLS[config.protocol]
         self.env = env if env is not None else make_env(config, config.num_envs)
+        try:
+            self._build(config, device, progress, tensorboard, resume_state, replay_file, state_file)
+        except BaseException:
+            self.env.close()  # a refused resume leaves no emulators (or TensorBoard threads) behind
+            if hasattr(self, "metrics"):
+                self.metrics.close()
+            raise
+
+    def _build(self, config: Config, device: torch.device, progress: bool, tensorboard: bool,
+               resume_state: dict[str, Any] | None, replay_file: Path | None, state_file: Path | None) -> None:
         self.num_envs = self.env.num_envs
         self.agent = Agent(self.env.num_actions, config, device)
         self.replay = ReplayMemory(config.replay_capacity_steps, self.num_envs,
@@ -125,14 +135,14 @@ class Trainer:
         self.logged_updates = 0
         self.show_progress = progress
         self.replay_warning_given = False
+        if resume_state is None:
+            self._start_episodes()
+        else:  # first, so that a checkpoint that cannot be resumed leaves the run's files untouched
+            self._load_state(resume_state, replay_file, state_file)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         save_config(config, self.run_dir / "config.json")
         self.metrics = MetricsWriter(self.run_dir, tensorboard=tensorboard,
                                      resume_from=None if resume_state is None else resume_state["metrics"])
-        if resume_state is None:
-            self._start_episodes()
-        else:
-            self._load_state(resume_state, replay_file, state_file)
 
     @classmethod
     def resume(cls, run_dir: Path, device: torch.device, *, total_frames: int | None = None,
