@@ -276,7 +276,12 @@ def _read_npy(zf: zipfile.ZipFile, name: str, shape: tuple[int, ...] | None, dty
         assert out is None or out.flags.c_contiguous
         array = out if out is not None else np.empty(found_shape, dtype=found_dtype)
         view = memoryview(array.reshape(-1).view(np.uint8)) if array.size else memoryview(b"")
-        got = f.readinto(view) if array.size else 0
+        got = 0
+        while got < len(view):  # in 16 MB pieces: one read of 1.8 GB would build a 1.8 GB temporary
+            count = f.readinto(view[got:got + (1 << 24)])
+            if not count:
+                break
+            got += count
         if got != array.nbytes or f.read(1):  # the extra read also makes zipfile check the CRC
             raise ValueError(f"replay record {name}: holds {'more' if got == array.nbytes else 'less'} data than its header declares")
     return array
