@@ -201,13 +201,19 @@ def test_sigkill_at_random_moments_always_leaves_a_resumable_run(tmp_path):
     assert frames == sorted(set(frames)) and frames[-1] == 24_000
 
 
-def test_sigterm_saves_a_checkpoint_and_names_the_resume_command(tmp_path):
-    run = tmp_path / "run"
+def _training_process(run):
+    """A training run in a subprocess, returned once it has logged three rows of train.csv."""
     proc = subprocess.Popen(_train_cmd(run), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 120
     while not (run / "train.csv").exists() or len(rows(run / "train.csv")) < 3:
         assert proc.poll() is None and time.monotonic() < deadline
         time.sleep(0.05)
+    return proc
+
+
+def test_sigterm_saves_a_checkpoint_and_names_the_resume_command(tmp_path):
+    run = tmp_path / "run"
+    proc = _training_process(run)
     proc.send_signal(signal.SIGTERM)
     out, err = proc.communicate(timeout=120)
     assert proc.returncode == 0, err
@@ -320,11 +326,7 @@ def test_a_full_disk_outside_checkpoints_is_one_line_too(tmp_path, capsys, monke
 
 def test_ctrl_c_says_at_once_that_it_saves_and_a_second_one_is_safe(tmp_path):
     run = tmp_path / "run"
-    proc = subprocess.Popen(_train_cmd(run), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 120
-    while not (run / "train.csv").exists() or len(rows(run / "train.csv")) < 3:
-        assert proc.poll() is None and time.monotonic() < deadline
-        time.sleep(0.05)
+    proc = _training_process(run)
     proc.send_signal(signal.SIGINT)
     time.sleep(0.02)
     proc.send_signal(signal.SIGINT)

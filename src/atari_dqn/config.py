@@ -291,19 +291,24 @@ def _format(value: Any) -> str:
     return str(value)
 
 
+def _allowed(meta: Any) -> str:
+    """A setting's allowed values as the docs write them: ' (a / b)' or ' [lo, hi]' ('' if any)."""
+    if meta.get("choices"):
+        return f" ({' / '.join(meta['choices'])})"
+    if meta.get("min") is not None or meta.get("max") is not None:
+        lo = "-inf" if meta.get("min") is None else _format(meta["min"])
+        hi = "inf" if meta.get("max") is None else _format(meta["max"])
+        return f" [{lo}, {hi}]"
+    return ""
+
+
 def settings_table() -> str:
     """Every setting as a markdown table (docs/settings.md holds it; a test keeps the two equal)."""
     report = PRESETS["report"]
     lines = ["| setting | nature | report | meaning |", "| --- | --- | --- | --- |"]
     for f in dataclasses.fields(Config):
         meta = f.metadata
-        allowed = ""
-        if meta.get("choices"):
-            allowed = f" ({' / '.join(meta['choices'])})"
-        elif meta.get("min") is not None or meta.get("max") is not None:
-            lo = "-inf" if meta.get("min") is None else _format(meta["min"])
-            hi = "inf" if meta.get("max") is None else _format(meta["max"])
-            allowed = f" [{lo}, {hi}]"
+        allowed = _allowed(meta)
         other = f"`{_format(report[f.name])}`" if f.name in report else ""
         lines.append(f"| `{f.name}` | `{_format(f.default)}` | {other} | {meta['help']}{allowed} |")
     return "\n".join(lines) + "\n"
@@ -323,13 +328,7 @@ def settings_listing(preset: str = "nature") -> str:
     rows = []
     for f in dataclasses.fields(Config):
         meta = f.metadata
-        allowed = ""
-        if meta.get("choices"):
-            allowed = f" ({' / '.join(meta['choices'])})"
-        elif meta.get("min") is not None or meta.get("max") is not None:
-            lo = "-inf" if meta.get("min") is None else _format(meta["min"])
-            hi = "inf" if meta.get("max") is None else _format(meta["max"])
-            allowed = f" [{lo}, {hi}]"
+        allowed = _allowed(meta)
         rows.append((f.name, _format(getattr(config, f.name)), unit_of(f.name), meta["help"] + allowed))
     widths = [max(len(row[i]) for row in rows) for i in range(3)]
     head = f"settings of the {preset} preset (change any with --set KEY=VALUE; docs/settings.md has them all)\n"
