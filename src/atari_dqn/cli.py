@@ -128,6 +128,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("run", type=Path, help="a run directory")
     p.add_argument("out", type=Path, help="the file to write, e.g. model.safetensors")
 
+    p = sub.add_parser("plot", help="draw the training curves of one or more runs")
+    p.add_argument("runs", type=Path, nargs="+", metavar="RUN", help="run directories (seeds of one setting are "
+                   "drawn as their mean with a 95%% confidence band)")
+    p.add_argument("--out", type=Path, metavar="DIR",
+                   help="where the figures go (default: RUN/plots for one run, plots/ for several)")
+
     p = sub.add_parser("settings", help="list every setting with its default and unit")
     p.add_argument("--preset", default="nature", help="whose defaults to show: nature or report (default nature)")
 
@@ -249,6 +255,25 @@ def cmd_games(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_plot(args: argparse.Namespace) -> int:
+    from atari_dqn.plots import plot_runs
+    from atari_dqn.rundata import load_run
+
+    runs = [load_run(path) for path in args.runs]
+    out = args.out or (args.runs[0] / "plots" if len(args.runs) == 1 else Path("plots"))
+    try:
+        written = plot_runs(runs, out, warn=lambda message: print(message, file=sys.stderr))
+    except OSError as e:
+        raise UserError(f"cannot write the figures to {out}: {e.strerror or e}") from None
+    for run in runs:
+        if run.skipped_rows:
+            print(f"note: {run.path}: {run.skipped_rows} CSV row(s) left out (half written or damaged)",
+                  file=sys.stderr)
+    for path in written:
+        print(f"wrote {path}")
+    return 0
+
+
 def cmd_settings(args: argparse.Namespace) -> int:
     from atari_dqn.config import settings_listing
 
@@ -281,7 +306,7 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = {"train": cmd_train, "eval": cmd_eval, "games": cmd_games, "settings": cmd_settings,
+COMMANDS = {"train": cmd_train, "eval": cmd_eval, "plot": cmd_plot, "games": cmd_games, "settings": cmd_settings,
             "bench": cmd_bench, "export": cmd_export}
 
 
