@@ -134,6 +134,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, metavar="DIR",
                    help="where the figures go (default: RUN/plots for one run, plots/ for several)")
 
+    p = sub.add_parser("inspect", help="what the network valued: extreme-Q frames, value trace, saliency, video")
+    p.add_argument("run", type=Path, help="a run directory, one checkpoint folder, or a model file (.safetensors)")
+    p.add_argument("--episodes", type=_positive_count, default=1,
+                   help="evaluation episodes to play and record (default 1; the value trace and video show the first)")
+    p.add_argument("--epsilon", type=_probability, help="default: the run's preset (nature 0.05, report 0.01)")
+    p.add_argument("--protocol", choices=("nature", "sticky"), help="default: the protocol the run trained under")
+    p.add_argument("--seed", type=_seed, default=0, help="seed of the episodes (default 0)")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help=DEVICE_HELP)
+    p.add_argument("--no-video", action="store_true", help="skip the mp4 of the first episode")
+    p.add_argument("--out", type=Path, metavar="DIR", help="where it all goes (default: RUN/inspect, or beside a "
+                   "model file)")
+
     p = sub.add_parser("settings", help="list every setting with its default and unit")
     p.add_argument("--preset", default="nature", help="whose defaults to show: nature or report (default nature)")
 
@@ -274,6 +286,30 @@ def cmd_plot(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_inspect(args: argparse.Namespace) -> int:
+    from atari_dqn import api
+    from atari_dqn.inspection import record, write_outputs
+
+    policy = api.load_policy(args.run, device=_device(args.device))
+    out = args.out or (args.run / "inspect" if args.run.is_dir() else args.run.with_name(f"{args.run.stem}.inspect"))
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise UserError(f"cannot write to {out}: {e.strerror or e}; pass --out DIR in a writable place") from None
+    _check_writable(out / "inspect.json")
+    rec = record(policy, episodes=args.episodes, epsilon=args.epsilon, seed=args.seed, protocol=args.protocol)
+    print(f"weights: {policy.source}; {len(rec.scores)} episode(s), {len(rec.q):,} agent steps, scores "
+          f"{', '.join(f'{s:g}' for s in rec.scores)}; highest max-Q {rec.highest.value:.3f}, "
+          f"lowest {rec.lowest.value:.3f}")
+    try:
+        written = write_outputs(rec, policy, out, video=not args.no_video)
+    except OSError as e:
+        raise UserError(f"cannot write to {out}: {e.strerror or e}") from None
+    for path in written:
+        print(f"wrote {path}")
+    return 0
+
+
 def cmd_settings(args: argparse.Namespace) -> int:
     from atari_dqn.config import settings_listing
 
@@ -306,7 +342,7 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = {"train": cmd_train, "eval": cmd_eval, "plot": cmd_plot, "games": cmd_games, "settings": cmd_settings,
+COMMANDS = {"train": cmd_train, "eval": cmd_eval, "plot": cmd_plot, "inspect": cmd_inspect, "games": cmd_games, "settings": cmd_settings,
             "bench": cmd_bench, "export": cmd_export}
 
 

@@ -104,6 +104,49 @@ class AtariEnv:
         self._env.close()
 
 
+class ScreenTwin:
+    """The full-colour 210x160 screens of one Atari game played in lockstep with an `AtariEnv` of
+    the same settings: ale-py's vector env gives only the preprocessed frames, so a second
+    emulator, reset with the same seed and given the same actions, shows what a person would
+    see (the emulator is deterministic given both, sticky actions included)."""
+
+    def __init__(self, config: Config, protocol: EvalProtocol) -> None:
+        from ale_py.vector_env import AtariVectorEnv
+
+        self._env = AtariVectorEnv(
+            config.game, 1, num_threads=1, repeat_action_probability=protocol.repeat_action_probability,
+            max_num_frames_per_episode=protocol.eval_max_episode_frames, frameskip=config.action_repeat_frames,
+            stack_num=1, grayscale=False, img_height=210, img_width=160, maxpool=False,
+            noop_max=config.noop_max_steps, episodic_life=False, life_loss_info=False, reward_clipping=False,
+            use_fire_reset=config.fire_reset, autoreset_mode="NextStep")
+
+    def reset(self, seed: int) -> np.ndarray:
+        obs, _ = self._env.reset(seed=np.array([seed], dtype=np.int64))
+        return obs[0, -1]
+
+    def step(self, action: int) -> np.ndarray:
+        obs, *_ = self._env.step(np.array([action], dtype=np.int32))
+        return obs[0, -1]
+
+    def close(self) -> None:
+        self._env.close()
+
+
+def action_names(game: str) -> list[str]:
+    """ALE's names of the game's minimal action set, in the order the agent's outputs use."""
+    if game == "catch":
+        from atari_dqn.toy import ACTION_NAMES
+
+        return list(ACTION_NAMES)
+    import ale_py
+    from ale_py import roms
+
+    ale_py.ALEInterface.setLoggerMode(ale_py.LoggerMode.Error)
+    ale = ale_py.ALEInterface()
+    ale.loadROM(roms.get_rom_path(game))
+    return [action.name for action in ale.getMinimalActionSet()]
+
+
 # Episode seeds live in two disjoint ranges, so no evaluation episode ever replays the start of a
 # training episode: training in [1, 2**30), evaluation in [2**30, 2**31). (ale-py ignores seed 0.)
 _SEED_RANGES = {"train": (1, 2**30 - 1), "eval": (2**30, 2**30)}

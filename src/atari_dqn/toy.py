@@ -37,6 +37,7 @@ FRAME_SIZE = 84
 BALL_PIXEL = 255
 PADDLE_PIXEL = 128
 ACTION_MOVES = np.array([0, -1, 1], dtype=np.int64)  # stay, left, right
+ACTION_NAMES = ("NOOP", "LEFT", "RIGHT")
 
 
 class CatchVectorEnv:

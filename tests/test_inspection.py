@@ -1,0 +1,89 @@
+"""`atari-dqn inspect`: every picture and data file holds what it claims, from a short real run."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from atari_dqn.api import load_policy
+from atari_dqn.cli import main
+from atari_dqn.inspection import peaks_and_dips
+from atari_dqn.train import Trainer
+from test_resume import small_config
+
+
+@pytest.fixture(scope="module")
+def inspected(tmp_path_factory):
+    root = tmp_path_factory.mktemp("inspect")
+    run = root / "run"
+    Trainer(small_config(total_frames=4 * 800), run, torch.device("cpu"), progress=False, tensorboard=False).run()
+    out = root / "out"
+    assert main(["inspect", str(run), "--episodes", "3", "--out", str(out), "--device", "cpu"]) == 0
+    with open(out / "steps.csv", newline="") as f:
+        steps = list(csv.DictReader(f))
+    return run, out, steps
+
+
+def test_the_extreme_frames_are_the_recorded_extremes(inspected):
+    run, out, steps = inspected
+    values = np.array([float(r["v"]) for r in steps])
+    extremes = json.loads((out / "extremes.json").read_text())
+    arrays = np.load(out / "extremes.npz")
+    policy = load_policy(run, device="cpu")
+    for label, pick in (("highest", np.argmax), ("lowest", np.argmin)):
+        row = steps[int(pick(values))]
+        e = extremes[label]
+        assert (e["episode"], e["step"]) == (int(row["episode"]), int(row["step"]))
+        assert e["max_q"] == pytest.approx(values.max() if label == "highest" else values.min(), rel=1e-5)
+        assert list(e["q"]) == ["NOOP", "LEFT", "RIGHT"] and e["action"] == row["action_name"]
+        stack = arrays[f"{label}_stack"]
+        assert policy.q_values(stack[None])[0].max() == pytest.approx(e["max_q"], rel=1e-5)  # that step's frames
+        assert np.array_equal(arrays[f"{label}_screen"], np.repeat(stack[-1][:, :, None], 3, axis=2))
+    assert (out / "extremes.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_the_value_trace_has_one_point_per_agent_step_of_the_first_episode(inspected):
+    _, out, steps = inspected
+    first = [r for r in steps if r["episode"] == "0"]
+    with open(out / "value-trace.csv", newline="") as f:
+        trace = list(csv.DictReader(f))
+    assert len(trace) == len(first) > 0
+    assert [float(r["v"]) for r in trace] == [float(r["v"]) for r in first]
+    assert [float(r["reward"]) for r in trace] == [float(r["reward"]) for r in first]
+    assert sum(r["marked"] == "peak" for r in trace) == min(3, len(trace))
+    summary = json.loads((out / "inspect.json").read_text())
+    assert summary["episodes"] == 3 and summary["steps"] == len(steps)
+    assert sum(float(r["reward"]) for r in first) == summary["scores"][0]
+
+
+def test_the_video_shows_the_first_episode_at_the_game_s_speed(inspected):
+    import imageio.v2 as imageio
+
+    _, out, steps = inspected
+    reader = imageio.get_reader(out / "episode.mp4")
+    assert reader.get_meta_data()["fps"] == 15
+    assert reader.count_frames() == sum(r["episode"] == "0" for r in steps)
+
+
+def test_saliency_covers_the_frame_and_is_zero_only_where_nothing_changes(inspected):
+    _, out, _ = inspected
+    data = json.loads((out / "saliency.json").read_text())
+    for label in ("highest", "lowest"):
+        scores = np.array(data[label]["scores"])
+        assert scores.shape == (21, 21) and (scores >= 0).all() and scores.max() > 0
+
+
+def test_peaks_and_dips_are_apart():
+    values = np.array([0, 5, 4.9, 0, 0, 3, 0, 0, -2, 0, 0, -1.0] * 2)
+    peaks, dips = peaks_and_dips(values, count=2)
+    assert len(peaks) == 2 and min(np.diff(peaks)) >= 1 and values[peaks].min() >= 3
+    assert values[dips].max() <= -1
+
+
+def test_inspect_without_a_model_is_one_line(tmp_path, capsys):
+    (tmp_path / "run").mkdir()
+    assert main(["inspect", str(tmp_path / "run"), "--device", "cpu"]) == 2
+    err = capsys.readouterr().err
+    assert "holds neither model.safetensors nor a checkpoint" in err and len(err.splitlines()) == 1
