@@ -95,6 +95,10 @@ class Session:
             if not args[1].endswith(".safetensors"):
                 self._ensure_run(args[1])
             return args + (["--episodes", "1"] if command == "eval" else [])
+        if command == "report":
+            for run in (a for a in args[1:] if not a.startswith("-")):
+                self._ensure_run(run)
+            return args
         if command == "inspect":
             self._ensure_run(args[1])
             return args

@@ -146,6 +146,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, metavar="DIR", help="where it all goes (default: RUN/inspect, or beside a "
                    "model file)")
 
+    p = sub.add_parser("report", help="one self-contained HTML page per run (or per set of runs)")
+    p.add_argument("runs", type=Path, nargs="+", metavar="RUN", help="run directories")
+    p.add_argument("--out", type=Path, metavar="DIR",
+                   help="where the page and its pictures go (default: RUN/report for one run, report/ for several)")
+
     p = sub.add_parser("settings", help="list every setting with its default and unit")
     p.add_argument("--preset", default="nature", help="whose defaults to show: nature or report (default nature)")
 
@@ -310,6 +315,20 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_report(args: argparse.Namespace) -> int:
+    from atari_dqn.report import write_report
+    from atari_dqn.rundata import load_run
+
+    runs = [load_run(path) for path in args.runs]
+    out = args.out or (args.runs[0] / "report" if len(args.runs) == 1 else Path("report"))
+    try:
+        page = write_report(runs, out, warn=lambda message: print(message, file=sys.stderr))
+    except OSError as e:
+        raise UserError(f"cannot write the report to {out}: {e.strerror or e}") from None
+    print(f"wrote {page} (open it in a browser; it needs no network)")
+    return 0
+
+
 def cmd_settings(args: argparse.Namespace) -> int:
     from atari_dqn.config import settings_listing
 
@@ -342,7 +361,7 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = {"train": cmd_train, "eval": cmd_eval, "plot": cmd_plot, "inspect": cmd_inspect, "games": cmd_games, "settings": cmd_settings,
+COMMANDS = {"train": cmd_train, "eval": cmd_eval, "plot": cmd_plot, "inspect": cmd_inspect, "report": cmd_report, "games": cmd_games, "settings": cmd_settings,
             "bench": cmd_bench, "export": cmd_export}
 
 

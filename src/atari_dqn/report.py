@@ -1,0 +1,290 @@
+"""One page per run: `atari-dqn report RUN [RUN ...]` writes a self-contained HTML page.
+
+The page opens with no network connection: its pictures and the video lie beside it, in the same
+directory, and it loads nothing else. For each run it shows what was trained (game, preset,
+protocol, frames, seed and every setting that differs from the preset), the training curves
+(`plot`), the final evaluation against random, human and Nature DQN with the human-normalized
+score, the inspect views and video when the run has them (`inspect`), and the settings in which
+the run departs from the paper. With runs of several games it adds a table of human-normalized
+scores with their median and interquartile mean, each with a stratified-bootstrap 95% interval
+(Agarwal et al. 2021, as the `rliable` package computes them).
+"""
+
+from __future__ import annotations
+
+import html
+import json
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from atari_dqn.config import PRESETS, make_config
+from atari_dqn.files import write_text
+from atari_dqn.games import display_name
+from atari_dqn.plots import plot_runs
+from atari_dqn.rundata import RunData
+from atari_dqn.scores import human_normalized, reference_scores
+
+INSPECT_FILES = ("extremes.png", "value-trace.png", "saliency.png", "episode.mp4")
+BOOTSTRAP_REPS = 2000
+
+
+# ----------------------------------------------------------------- aggregates (Agarwal et al. 2021)
+def iqm(scores_by_game: list[np.ndarray]) -> float:
+    """Interquartile mean: the mean of the middle 50% of all runs' scores, every game pooled (the
+    25% trimmed mean, as scipy.stats.trim_mean(scores, 0.25) and rliable compute it)."""
+    flat = np.sort(np.concatenate([np.asarray(g, dtype=float).ravel() for g in scores_by_game]))
+    cut = int(0.25 * len(flat))
+    return float(flat[cut:len(flat) - cut].mean())
+
+
+def stratified_bootstrap_ci(scores_by_game: list[np.ndarray], statistic, *, reps: int = BOOTSTRAP_REPS,
+                            seed: int = 0) -> tuple[float, float]:
+    """A 95% percentile interval of `statistic` over all runs, resampling runs with replacement
+    within each game (each game keeps its number of runs)."""
+    rng = np.random.default_rng(seed)
+    values = []
+    for _ in range(reps):
+        values.append(statistic([g[rng.integers(0, len(g), len(g))] for g in scores_by_game]))
+    low, high = np.percentile(values, [2.5, 97.5])
+    return float(low), float(high)
+
+
+def median_of_game_means(scores_by_game: list[np.ndarray]) -> float:
+    """The median over games of each game's mean over its runs (rliable's aggregate median)."""
+    return float(np.median([np.mean(g) for g in scores_by_game]))
+
+
+# ----------------------------------------------------------------- one run
+@dataclass
+class RunSummary:
+    run: RunData
+    frames: int
+    evaluation: dict[str, Any] | None  # the eval-*.json the report shows
+    evaluation_file: str | None
+
+    @property
+    def human_normalized(self) -> float | None:
+        ref = reference_scores(self.run.config.game)
+        if ref is None or self.evaluation is None:
+            return None
+        return human_normalized(float(self.evaluation["mean"]), ref)
+
+
+def summarize(run: RunData) -> RunSummary:
+    """How far the run trained, and its final evaluation: the eval-*.json of its own protocol with
+    the most episodes (then the newest)."""
+    frames = int(np.nanmax(run.train["frames"])) if len(run.train["frames"]) else 0
+    summary = run.path / "summary.json"
+    try:
+        frames = max(frames, int(json.loads(summary.read_text())["frames"]))
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    candidates = []
+    for path in sorted(run.path.glob("eval-*.json")):
+        try:
+            data = json.loads(path.read_text())
+            candidates.append((data["protocol"]["name"] == run.config.protocol, len(data["scores"]),
+                               path.stat().st_mtime, path, data))
+        except (OSError, ValueError, KeyError, TypeError):
+            continue
+    if not candidates:
+        return RunSummary(run, frames, None, None)
+    *_, path, data = max(candidates, key=lambda c: c[:3])
+    return RunSummary(run, frames, data, path.name)
+
+
+def differing_settings(run: RunData) -> list[tuple[str, Any, Any]]:
+    """(setting, this run's value, the preset's) for every setting the run changed."""
+    preset = make_config(run.config.preset)
+    mine = run.config.to_dict()
+    return [(k, v, preset.to_dict()[k]) for k, v in mine.items()
+            if k not in ("game", "seed", "preset") and v != preset.to_dict()[k]]
+
+
+def paper_deviations(run: RunData) -> list[str]:
+    """The ways this run departs from Mnih et al. 2015, in words (docs/deviations.md has them all)."""
+    nature = make_config("nature").to_dict()
+    out = []
+    for key, value in run.config.to_dict().items():
+        if key in ("game", "seed", "preset", "total_frames", "precision", "fire_reset") or value == nature[key]:
+            continue
+        out.append(f"{key} = {value} (the paper: {nature[key]})")
+    if run.config.total_frames < nature["total_frames"]:
+        out.append(f"trained for {run.config.total_frames:,} frames, {run.config.total_frames / 2e6:.1f}% of the "
+                   f"paper's 200,000,000")
+    if run.config.preset in PRESETS and run.config.preset != "nature":
+        out.append(f"the {run.config.preset} preset")
+    out.append(f"precision {run.config.precision}: on CPUs with native bfloat16 the convolutions run in bfloat16 "
+               f"autocast (measured to change no greedy action of a trained network)")
+    out.append("evaluation during training: 5 episodes every 1M frames (the paper's released code: 125,000 "
+               "steps every 250,000 agent steps)")
+    return out
+
+
+# ----------------------------------------------------------------- the page
+def write_report(runs: list[RunData], out: Path, warn=print) -> Path:
+    """The page and everything it shows, in `out`; returns the page's path."""
+    out.mkdir(parents=True, exist_ok=True)
+    summaries = [summarize(run) for run in runs]
+    sections = []
+    figures = plot_runs(runs, out / "curves", warn=warn)
+    if len(runs) > 1:
+        sections.append(_aggregate_section(summaries))
+    for i, summary in enumerate(summaries):
+        sections.append(_run_section(summary, out, f"run{i + 1}", figures if len(runs) == 1 else None))
+    if len(runs) > 1:
+        sections.append("<h2>Training curves</h2>" + "".join(
+            _figure(f"curves/{p.name}", p.stem) for p in figures if p.suffix == ".png"))
+    games = sorted({display_name(r.config.game) for r in runs})
+    title = f"atari-dqn report: {', '.join(games)}"
+    page = PAGE.format(title=html.escape(title), body="\n".join(sections))
+    path = out / "index.html"
+    write_text(path, page)
+    return path
+
+
+def _figure(src: str, caption: str) -> str:
+    return f'<figure><img src="{html.escape(src)}" alt="{html.escape(caption)}"><figcaption>' \
+           f'{html.escape(caption)}</figcaption></figure>'
+
+
+def _table(rows: list[list[str]], header: list[str]) -> str:
+    head = "".join(f"<th>{html.escape(h)}</th>" for h in header)
+    body = "".join("<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in row) + "</tr>" for row in rows)
+    return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+
+
+def _run_section(summary: RunSummary, out: Path, slug: str, figures: list[Path] | None) -> str:
+    run, c = summary.run, summary.run.config
+    name = display_name(c.game)
+    parts = [f"<h2>{html.escape(name)}: {html.escape(run.name)}</h2>"]
+    trained = [["game", f"{name} ({c.game})"], ["agent", f"DQN, {c.preset} preset"],
+               ["protocol", c.protocol], ["trained", f"{summary.frames:,} frames of {c.total_frames:,} "
+                                                     f"({summary.frames // c.action_repeat_frames:,} agent steps)"],
+               ["seed", str(c.seed)], ["run directory", str(run.path)]]
+    parts.append(_table(trained, ["what", "value"]))
+    changed = differing_settings(run)
+    parts.append("<h3>Settings changed from the preset</h3>" + (
+        _table([[k, v, p] for k, v, p in changed], ["setting", "this run", f"{c.preset} preset"]) if changed
+        else "<p>None: every setting is the preset's.</p>"))
+    parts.append("<h3>Final evaluation</h3>" + _evaluation(summary))
+    if figures is not None:
+        parts.append("<h3>Training curves</h3>" + "".join(
+            _figure(f"curves/{p.name}", p.stem) for p in figures if p.suffix == ".png"))
+    parts.append("<h3>Inside the network</h3>" + _inspect_views(run, out, slug))
+    parts.append("<h3>Where this run departs from the paper</h3><ul>" + "".join(
+        f"<li>{html.escape(d)}</li>" for d in paper_deviations(run)) + "</ul>")
+    return "<section>" + "\n".join(parts) + "</section>"
+
+
+def _evaluation(summary: RunSummary) -> str:
+    e = summary.evaluation
+    if e is None:
+        return (f"<p>No final evaluation yet: <code>atari-dqn eval {html.escape(str(summary.run.path))}</code> "
+                f"plays it.</p>")
+    rows = [["this run", f"{e['mean']:.1f} ± {e['std']:.1f}",
+             f"{len(e['scores'])} episodes, ε = {e['epsilon']:g}, {e['protocol']['name']} protocol"]]
+    ref = reference_scores(summary.run.config.game)
+    if ref is not None:
+        rows += [["random", f"{ref.random:g}", "57-game no-op baselines"],
+                 ["human", f"{ref.human:g}", "57-game no-op baselines"]]
+        if ref.dqn_nature_mean is not None:
+            rows.append(["Nature DQN", f"{ref.dqn_nature_mean:g} ± {ref.dqn_nature_std:g}",
+                         "Mnih et al. 2015, 200M frames"])
+    text = _table(rows, ["agent", "score", "how"])
+    if summary.human_normalized is not None:
+        text += f"<p>Human-normalized score: <b>{summary.human_normalized:.1f}%</b> (0% random, 100% human).</p>"
+    else:
+        text += "<p>No published scores for this game: no human-normalized score.</p>"
+    return text + f"<p class=note>From {html.escape(summary.evaluation_file or '')}.</p>"
+
+
+def _inspect_views(run: RunData, out: Path, slug: str) -> str:
+    source = run.path / "inspect"
+    present = [name for name in INSPECT_FILES if (source / name).is_file()]
+    if not present:
+        return (f"<p>Not inspected yet: <code>atari-dqn inspect {html.escape(str(run.path))}</code> records the "
+                f"extreme-Q frames, the value trace, saliency and a video.</p>")
+    target = out / slug
+    target.mkdir(exist_ok=True)
+    parts = []
+    for name in present:
+        shutil.copyfile(source / name, target / name)
+        if name.endswith(".mp4"):
+            parts.append(f'<figure><video controls muted preload="metadata" src="{slug}/{name}"></video>'
+                         f'<figcaption>the first inspected episode, Q of each action beside the screen'
+                         f'</figcaption></figure>')
+        else:
+            parts.append(_figure(f"{slug}/{name}", name.removesuffix(".png").replace("-", " ")))
+    return "".join(parts)
+
+
+def _aggregate_section(summaries: list[RunSummary]) -> str:
+    by_game: dict[str, list[float]] = {}
+    rows = []
+    for s in summaries:
+        hns = s.human_normalized
+        rows.append([display_name(s.run.config.game), s.run.name, s.run.config.seed,
+                     "" if s.evaluation is None else f"{s.evaluation['mean']:.1f}",
+                     "" if hns is None else f"{hns:.1f}%"])
+        if hns is not None:
+            by_game.setdefault(s.run.config.game, []).append(hns)
+    text = "<h2>Across games</h2>" + _table(rows, ["game", "run", "seed", "final score", "human-normalized"])
+    if len(by_game) < 2:
+        return text + "<p>Aggregates need evaluated runs of at least two games with published scores.</p>"
+    groups = [np.asarray(v) for v in by_game.values()]
+    scores = np.concatenate(groups)
+    lines = []
+    for label, statistic in (("median", median_of_game_means), ("interquartile mean (IQM)", iqm)):
+        low, high = stratified_bootstrap_ci(groups, statistic)
+        lines.append([label, f"{statistic(groups):.1f}%", f"[{low:.1f}%, {high:.1f}%]"])
+    return text + _table(lines, ["human-normalized", "value", "95% interval (stratified bootstrap)"]) + (
+        f"<p class=note>Over {len(scores)} runs of {len(groups)} games; {BOOTSTRAP_REPS:,} bootstrap samples "
+        f"resampling runs within each game (Agarwal et al. 2021).</p>")
+
+
+PAGE = """<!DOCTYPE html>
+<html lang="en">
+<head>
+<meta charset="utf-8">
+<title>{title}</title>
+<style>
+body {{ font-family: sans-serif; max-width: 1150px; margin: 2em auto; color: #222; line-height: 1.4; }}
+table {{ border-collapse: collapse; margin: 0.6em 0; }}
+td, th {{ border: 1px solid #ccc; padding: 0.25em 0.6em; text-align: left; }}
+figure {{ margin: 1em 0; }} img, video {{ max-width: 100%; }}
+figcaption, .note {{ color: #666; font-size: 0.85em; }}
+section {{ border-top: 2px solid #ddd; margin-top: 2em; }}
+</style>
+</head>
+<body>
+<h1>{title}</h1>
+<p class=note>Written by atari-dqn; every picture and the video lie beside this page.</p>
+{body}
+<pre id="page-check" hidden></pre>
+<script>
+// For the test: once everything has loaded, say which pictures or videos failed to.
+window.addEventListener("error", e => {{  // capture: failed pictures and videos report here too
+  document.body.dataset.errors = (document.body.dataset.errors || "") + (e.message || ("cannot load " + (e.target.src || e.target))) + ";";
+}}, true);
+window.addEventListener("load", () => {{
+  const broken = [...document.images].filter(i => !i.complete || i.naturalWidth === 0).map(i => i.src);
+  const videos = [...document.querySelectorAll("video")];
+  const settle = () => {{
+    const bad = videos.filter(v => v.error || v.readyState < 1).map(v => v.src + (v.error ? " error " + v.error.code : ""));
+    document.getElementById("page-check").textContent = JSON.stringify({{
+      images: document.images.length, broken, videos: videos.length, badVideos: bad,
+      errors: document.body.dataset.errors || "" }});
+  }};
+  Promise.all(videos.map(v => v.readyState >= 1 || v.error ? null :
+    new Promise(r => {{ v.addEventListener("loadedmetadata", r); v.addEventListener("error", r); }})))
+    .then(settle);
+}});
+</script>
+</body>
+</html>
+"""

@@ -1,0 +1,94 @@
+"""`atari-dqn report`: one page per run that opens with no network and shows what it claims."""
+
+import json
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+import torch
+
+from atari_dqn.cli import main
+from atari_dqn.report import iqm, median_of_game_means, stratified_bootstrap_ci
+from atari_dqn.train import Trainer
+from test_plots import _fake_run
+from test_resume import small_config
+
+
+@pytest.fixture(scope="module")
+def reported(tmp_path_factory):
+    """A short real Catch run, evaluated and inspected, and its report."""
+    root = tmp_path_factory.mktemp("report")
+    run = root / "run"
+    config = small_config(total_frames=4 * 800, batch_size=16)
+    Trainer(config, run, torch.device("cpu"), progress=False, tensorboard=False).run()
+    assert main(["eval", str(run), "--episodes", "3", "--device", "cpu"]) == 0
+    assert main(["inspect", str(run), "--device", "cpu"]) == 0
+    assert main(["report", str(run)]) == 0
+    return run, run / "report" / "index.html"
+
+
+def test_the_page_says_what_was_trained_and_how_it_scored(reported):
+    run, page = reported
+    text = page.read_text()
+    assert "Catch" in text and "nature preset" in text and "3,200 frames" in text
+    assert "<td>batch_size</td><td>16</td><td>32</td>" in text  # a setting changed from the preset
+    evaluation = json.loads(next(run.glob("eval-*.json")).read_text())
+    assert f"{evaluation['mean']:.1f} ± {evaluation['std']:.1f}" in text and "3 episodes" in text
+    for name in ("extremes.png", "value-trace.png", "saliency.png", "episode.mp4"):
+        assert f'run1/{name}"' in text and (page.parent / "run1" / name).is_file()
+    assert 'src="curves/Catch-score.png"' in text and (page.parent / "curves" / "Catch-score.png").is_file()
+    assert "http://" not in text and "https://" not in text  # nothing to fetch
+
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="no chromium here (.ci/run installs it: apt-get install -y chromium)")
+def test_the_page_renders_in_a_real_browser_with_every_picture_and_the_video(reported, tmp_path):
+    _, page = reported
+    common = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", "--hide-scrollbars",
+              f"--user-data-dir={tmp_path / 'profile'}"]
+    dom = subprocess.run(common + ["--virtual-time-budget=20000", "--dump-dom", page.as_uri()],
+                         capture_output=True, text=True, timeout=180).stdout
+    check = json.loads(dom.split('<pre id="page-check" hidden="">')[1].split("</pre>")[0])
+    assert check["images"] >= 8 and check["broken"] == [], check
+    assert check["videos"] == 1 and check["badVideos"] == [], check
+    assert check["errors"] == "", check
+    shot = tmp_path / "report.png"
+    subprocess.run(common + ["--window-size=1200,2000", f"--screenshot={shot}", page.as_uri()],
+                   capture_output=True, timeout=180)
+    assert shot.read_bytes()[:4] == b"\x89PNG" and shot.stat().st_size > 20_000
+
+
+def _evaluated(path, game, mean):
+    run = _fake_run(path, game=game)
+    (run / "eval-nature-eps0.05-30ep-seed0.json").write_text(json.dumps({
+        "protocol": {"name": "nature"}, "scores": [mean] * 30, "mean": mean, "std": 0.0, "epsilon": 0.05}))
+    return run
+
+
+def test_runs_of_several_games_get_the_aggregate_table(tmp_path, capsys):
+    runs = [_evaluated(tmp_path / "d1", "demon_attack", 1971.0), _evaluated(tmp_path / "d2", "demon_attack", 152.1),
+            _evaluated(tmp_path / "p1", "pong", 14.6)]
+    assert main(["report", *map(str, runs), "--out", str(tmp_path / "page")]) == 0
+    text = (tmp_path / "page" / "index.html").read_text()
+    assert "Across games" in text and "100.0%" in text and "0.0%" in text
+    assert "interquartile mean (IQM)" in text and "stratified bootstrap" in text
+
+
+def test_iqm_median_and_their_intervals():
+    games = [np.array([0.0, 10.0, 20.0, 30.0]), np.array([100.0, 200.0, 300.0, 400.0])]
+    pooled = np.sort(np.concatenate(games))  # 8 scores: trim 2 from each end
+    assert iqm(games) == pytest.approx(pooled[2:6].mean())
+    assert median_of_game_means(games) == pytest.approx(np.median([15.0, 250.0]))
+    low, high = stratified_bootstrap_ci(games, iqm, reps=500)
+    assert low < iqm(games) < high
+    same = [np.full(5, 7.0), np.full(3, 9.0)]  # nothing to resample: the interval is the point
+    assert stratified_bootstrap_ci(same, median_of_game_means, reps=50) == (8.0, 8.0)
+
+
+def test_a_report_of_something_that_is_not_a_run_is_one_line(tmp_path, capsys):
+    assert main(["report", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "is not a run directory" in err and len(err.splitlines()) == 1
