@@ -87,3 +87,17 @@ def test_inspect_without_a_model_is_one_line(tmp_path, capsys):
     assert main(["inspect", str(tmp_path / "run"), "--device", "cpu"]) == 2
     err = capsys.readouterr().err
     assert "holds neither model.safetensors nor a checkpoint" in err and len(err.splitlines()) == 1
+
+
+def test_the_tsne_map_places_every_recorded_state_with_its_value(inspected):
+    _, out, steps = inspected
+    with open(out / "tsne.csv", newline="") as f:
+        points = list(csv.DictReader(f))
+    assert len(points) == min(len(steps), 2000)
+    value_at = {(r["episode"], r["step"]): float(r["v"]) for r in steps}
+    assert all(float(p["v"]) == pytest.approx(value_at[(p["episode"], p["step"])], rel=1e-5) for p in points)
+    xy = np.array([[float(p["x"]), float(p["y"])] for p in points])
+    assert np.isfinite(xy).all() and xy.std(axis=0).min() > 0
+    marked = [p for p in points if p["thumbnail"]]
+    assert 1 <= len(marked) <= 8 and all(p["episode"] == "0" for p in marked)  # thumbnails have screens
+    assert (out / "tsne.png").read_bytes()[:4] == b"\x89PNG"

@@ -171,6 +171,12 @@ class Policy:
         """Q(s, a) for every action: (K, history, 84, 84) uint8 -> (K, num_actions) float32."""
         return self.network(torch.as_tensor(observations, device=self.device)).float().cpu().numpy()
 
+    @torch.no_grad()
+    def features_and_q_values(self, observations: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The last hidden layer (K, 512) and Q(s, a) (K, num_actions) of a batch of observations."""
+        features = self.network.features(torch.as_tensor(observations, device=self.device))
+        return features.float().cpu().numpy(), self.network.head(features).float().cpu().numpy()
+
     def act(self, observations: np.ndarray, epsilon: float = 0.0, rng: np.random.Generator | None = None
             ) -> np.ndarray:
         """One action per observation: greedy, or epsilon-greedy with `rng` (a fresh one if None)."""

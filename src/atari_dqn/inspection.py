@@ -10,6 +10,8 @@ writes into RUN/inspect (or --out):
 - `value-trace.png` / `value-trace.csv`: V(s) = max_a Q(s, a) at every step of the first
   episode, with the screens at its three highest peaks and three deepest dips and the rewards
   marked on the time axis (Nature Figure 3);
+- `tsne.png` / `tsne.csv`: a t-SNE map of the last hidden layer (512 units) over the visited
+  states, coloured by V, with screens of a few of them (Nature Figure 4);
 - `saliency.png` / `saliency.json`: perturbation saliency (Greydanus et al. 2018) of the two
   extreme states: how much blurring each spot of the newest frame changes the Q values;
 - `episode.mp4`: the first episode at the game's speed (15 agent steps a second), each action's
@@ -71,6 +73,7 @@ class Recording:
     highest: Extreme | None = None
     lowest: Extreme | None = None
     first_screens: list[np.ndarray] = field(default_factory=list)  # every screen of episode 0
+    features: list[np.ndarray] = field(default_factory=list)  # the last hidden layer (512) at each step
 
     def values(self) -> np.ndarray:
         return np.array([q.max() for q in self.q], dtype=np.float32)
@@ -98,7 +101,9 @@ def record(policy: Policy, *, episodes: int, epsilon: float | None = None, seed:
             screen = twin.reset(episode_seed) if twin else _screen_of(obs[0])
             score, t = 0.0, 0
             while True:
-                q = policy.q_values(obs)[0]
+                features, q = policy.features_and_q_values(obs)
+                q = q[0]
+                rec.features.append(features[0].astype(np.float16))
                 action = int(rng.integers(policy.num_actions)) if rng.random() < epsilon else int(q.argmax())
                 extreme = Extreme(index, t, q, action, obs[0].copy(), screen)
                 if rec.highest is None or extreme.value > rec.highest.value:
@@ -185,7 +190,7 @@ def write_outputs(rec: Recording, policy: Policy, out: Path, *, video: bool = Tr
     """Every figure, data file and the video of `rec` into `out`; returns the files written."""
     out.mkdir(parents=True, exist_ok=True)
     written = [_steps_csv(rec, out / "steps.csv"), *_extremes(rec, out), *_value_trace(rec, out),
-               *_saliency(rec, policy, out)]
+               *_saliency(rec, policy, out), *_tsne(rec, out)]
     if video:
         written.append(_video(rec, out / "episode.mp4"))
     summary = {"game": rec.game, "protocol": rec.protocol, "epsilon": rec.epsilon, "episodes": len(rec.scores),
@@ -291,6 +296,66 @@ def _value_trace(rec: Recording, out: Path) -> list[Path]:
     for step, (v, r) in enumerate(zip(values, rewards)):
         writer.writerow([step, f"{v:.6g}", r, "peak" if step in peaks else "dip" if step in dips else ""])
     data = out / "value-trace.csv"
+    write_text(data, buffer.getvalue())
+    return [figure, data]
+
+
+TSNE_MAX_STATES = 2000  # t-SNE's cost grows faster than the states; more are subsampled evenly
+
+
+def tsne_map(features: np.ndarray, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """(indices of the states embedded, their 2-D t-SNE coordinates): scikit-learn's TSNE,
+    perplexity 30 (or fewer states' worth), PCA initialisation, on at most TSNE_MAX_STATES states."""
+    from sklearn.manifold import TSNE
+
+    chosen = np.unique(np.linspace(0, len(features) - 1, min(len(features), TSNE_MAX_STATES)).astype(int))
+    x = features[chosen].astype(np.float32)
+    perplexity = float(min(30, max(2, (len(chosen) - 1) // 3)))
+    return chosen, TSNE(n_components=2, perplexity=perplexity, init="pca", random_state=seed).fit_transform(x)
+
+
+def _tsne(rec: Recording, out: Path) -> list[Path]:
+    if len(rec.features) < 5:
+        return []
+    chosen, xy = tsne_map(np.stack(rec.features))
+    values = rec.values()[chosen]
+    episodes = np.array(rec.episode)[chosen]
+    steps = np.array(rec.step)[chosen]
+    fig = _figure(9, 7)
+    grid = fig.add_gridspec(3, 4, width_ratios=[1, 1, 1, 1], height_ratios=[1, 3, 1])
+    ax = fig.add_subplot(grid[1, :])
+    points = ax.scatter(xy[:, 0], xy[:, 1], c=values, cmap="viridis", s=6)
+    fig.colorbar(points, ax=ax, label="V(s) = max_a Q(s, a)")
+    ax.set_xticks([])
+    ax.set_yticks([])
+    # Thumbnails: states of the first episode (whose screens are kept) at the map's four edges and
+    # at its highest and lowest value, linked to their points.
+    first = np.flatnonzero(episodes == 0)
+    picks = []
+    if len(first):
+        for order in (xy[first, 0], -xy[first, 0], xy[first, 1], -xy[first, 1], -values[first], values[first]):
+            i = int(first[np.argmin(order)])
+            if i not in picks:
+                picks.append(i)
+    for slot, i in enumerate(picks[:8]):
+        thumb = fig.add_subplot(grid[0 if slot < 4 else 2, slot % 4])
+        thumb.imshow(rec.first_screens[steps[i]])
+        thumb.set_title(f"step {steps[i]}: V {values[i]:.3f}", fontsize=7)
+        thumb.set_xticks([])
+        thumb.set_yticks([])
+        ax.scatter(xy[i, 0], xy[i, 1], s=60, facecolors="none", edgecolors="red")
+        ax.annotate(str(slot + 1), xy[i], fontsize=8, color="red")
+        thumb.set_xlabel(f"({slot + 1})", fontsize=7, color="red")
+    fig.suptitle(f"{display_name(rec.game)}: t-SNE map of the last hidden layer (512 units) over "
+                 f"{len(chosen):,} visited states, coloured by V (Nature Fig. 4)", fontsize=9)
+    figure = _save(fig, out / "tsne.png")
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(["episode", "step", "x", "y", "v", "thumbnail"])
+    for n, i in enumerate(range(len(chosen))):
+        writer.writerow([episodes[i], steps[i], f"{xy[i, 0]:.4f}", f"{xy[i, 1]:.4f}", f"{values[i]:.6g}",
+                         picks.index(i) + 1 if i in picks[:8] else ""])
+    data = out / "tsne.csv"
     write_text(data, buffer.getvalue())
     return [figure, data]
 

@@ -61,11 +61,15 @@ class QNetwork(nn.Module):
             self.torso.to(memory_format=torch.channels_last)
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
+        return self.head(self.features(frames))
+
+    def features(self, frames: torch.Tensor) -> torch.Tensor:
+        """The torso's output, the last hidden layer (B, 512) in float32: what the head reads."""
         if not self.bf16:
-            return self.head(self.torso(frames))
+            return self.torso(frames)
         with torch.autocast(frames.device.type, dtype=torch.bfloat16):
             features = self.torso(frames.contiguous(memory_format=torch.channels_last))
-        return self.head(features.float())
+        return features.float()
 
 
 BF16_CPU_FLAGS = frozenset({"amx_bf16", "avx512_bf16"})

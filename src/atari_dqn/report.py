@@ -28,7 +28,7 @@ from atari_dqn.plots import plot_runs
 from atari_dqn.rundata import RunData
 from atari_dqn.scores import human_normalized, reference_scores
 
-INSPECT_FILES = ("extremes.png", "value-trace.png", "saliency.png", "episode.mp4")
+INSPECT_FILES = ("extremes.png", "value-trace.png", "tsne.png", "saliency.png", "episode.mp4")
 BOOTSTRAP_REPS = 2000
 
 
