@@ -37,6 +37,7 @@ def test_the_page_says_what_was_trained_and_how_it_scored(reported):
     assert f"{evaluation['mean']:.1f} ± {evaluation['std']:.1f}" in text and "3 episodes" in text
     for name in ("extremes.png", "value-trace.png", "saliency.png", "episode.mp4"):
         assert f'run1/{name}"' in text and (page.parent / "run1" / name).is_file()
+    assert "Inspected: 1 episode(s)" in text and "(3,200 frames)" in text
     assert 'src="curves/Catch-score.png"' in text and (page.parent / "curves" / "Catch-score.png").is_file()
     assert "http://" not in text and "https://" not in text  # nothing to fetch
 

@@ -212,6 +212,15 @@ def _inspect_views(run: RunData, out: Path, slug: str) -> str:
     target = out / slug
     target.mkdir(exist_ok=True)
     parts = []
+    try:
+        seen = json.loads((source / "inspect.json").read_text())
+        weights, trained = seen["weights"], seen["weights"].get("frames")
+        parts.append(f"<p class=note>Inspected: {seen['episodes']} episode(s), scores "
+                     f"{', '.join(f'{x:g}' for x in seen['scores'])}, {seen['protocol']} protocol, ε = "
+                     f"{seen['epsilon']:g}, with {html.escape(str(weights['path']))}"
+                     f"{f' ({trained:,} frames)' if trained else ''}.</p>")
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
     for name in present:
         shutil.copyfile(source / name, target / name)
         if name.endswith(".mp4"):
