@@ -114,7 +114,7 @@ def paper_deviations(run: RunData) -> list[str]:
             continue
         out.append(f"{key} = {value} (the paper: {nature[key]})")
     if run.config.total_frames < nature["total_frames"]:
-        out.append(f"trained for {run.config.total_frames:,} frames, {run.config.total_frames / 2e6:.1f}% of the "
+        out.append(f"trained for {run.config.total_frames:,} frames, {run.config.total_frames / 2e6:.2g}% of the "
                    f"paper's 200,000,000")
     if run.config.preset in PRESETS and run.config.preset != "nature":
         out.append(f"the {run.config.preset} preset")
