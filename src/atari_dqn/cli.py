@@ -272,12 +272,19 @@ def cmd_games(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_plot(args: argparse.Namespace) -> int:
-    from atari_dqn.plots import plot_runs
+def _runs_and_out(args: argparse.Namespace, name: str):
+    """The runs `plot` and `report` read, and where they write: --out, else RUN/NAME for one run
+    and NAME/ here for several."""
     from atari_dqn.rundata import load_run
 
     runs = [load_run(path) for path in args.runs]
-    out = args.out or (args.runs[0] / "plots" if len(args.runs) == 1 else Path("plots"))
+    return runs, args.out or (args.runs[0] / name if len(args.runs) == 1 else Path(name))
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    from atari_dqn.plots import plot_runs
+
+    runs, out = _runs_and_out(args, "plots")
     try:
         written = plot_runs(runs, out, warn=lambda message: print(message, file=sys.stderr))
     except OSError as e:
@@ -317,10 +324,8 @@ def cmd_inspect(args: argparse.Namespace) -> int:
 
 def cmd_report(args: argparse.Namespace) -> int:
     from atari_dqn.report import write_report
-    from atari_dqn.rundata import load_run
 
-    runs = [load_run(path) for path in args.runs]
-    out = args.out or (args.runs[0] / "report" if len(args.runs) == 1 else Path("report"))
+    runs, out = _runs_and_out(args, "report")
     try:
         page = write_report(runs, out, warn=lambda message: print(message, file=sys.stderr))
     except OSError as e:

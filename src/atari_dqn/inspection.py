@@ -105,11 +105,11 @@ def record(policy: Policy, *, episodes: int, epsilon: float | None = None, seed:
                 q = q[0]
                 rec.features.append(features[0].astype(np.float16))
                 action = int(rng.integers(policy.num_actions)) if rng.random() < epsilon else int(q.argmax())
-                extreme = Extreme(index, t, q, action, obs[0].copy(), screen)
-                if rec.highest is None or extreme.value > rec.highest.value:
-                    rec.highest = extreme
-                if rec.lowest is None or extreme.value < rec.lowest.value:
-                    rec.lowest = extreme
+                value = float(q.max())  # the frames are copied only for a new extreme, not every step
+                if rec.highest is None or value > rec.highest.value:
+                    rec.highest = Extreme(index, t, q, action, obs[0].copy(), screen)
+                if rec.lowest is None or value < rec.lowest.value:
+                    rec.lowest = Extreme(index, t, q, action, obs[0].copy(), screen)
                 if index == 0:
                     rec.first_screens.append(screen)
                 obs, reward, terminated, truncated, _ = env.step(np.array([action]))

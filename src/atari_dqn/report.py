@@ -99,10 +99,9 @@ def summarize(run: RunData) -> RunSummary:
 
 def differing_settings(run: RunData) -> list[tuple[str, Any, Any]]:
     """(setting, this run's value, the preset's) for every setting the run changed."""
-    preset = make_config(run.config.preset)
-    mine = run.config.to_dict()
-    return [(k, v, preset.to_dict()[k]) for k, v in mine.items()
-            if k not in ("game", "seed", "preset") and v != preset.to_dict()[k]]
+    preset = make_config(run.config.preset).to_dict()
+    return [(k, v, preset[k]) for k, v in run.config.to_dict().items()
+            if k not in ("game", "seed", "preset") and v != preset[k]]
 
 
 def paper_deviations(run: RunData) -> list[str]:
