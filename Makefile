@@ -10,7 +10,7 @@ RUN ?= runs/$(GAME)-nature-seed0
 # of the multi-GB CUDA one.
 TORCH_INDEX ?=
 
-.PHONY: install train resume eval tensorboard test clean
+.PHONY: install train resume eval tensorboard test test-learning clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -34,8 +34,13 @@ eval: install
 tensorboard: install
 	$(BIN)/tensorboard --logdir $(dir $(RUN))
 
+# `make test` stays under 15 minutes on 2 cores; `make test-learning` adds each successor agent
+# learning Catch (about 17 minutes more). CI runs both.
 test: install
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -m "not learning"
+
+test-learning: install
+	$(BIN)/python -m pytest -q -m learning
 
 clean:
 	rm -rf $(VENV) build src/*.egg-info .pytest_cache

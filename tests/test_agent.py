@@ -71,7 +71,7 @@ def all_equal(xs, ys) -> bool:
 def set_target_head_bias(agent: Agent) -> None:
     """Make the target network clearly different from the online one (and its max well defined)."""
     with torch.no_grad():
-        agent.target.head.linear.bias.copy_(torch.tensor([0.0, 2.0, -1.0, 0.5, 3.0, -2.0]))
+        agent.target.head.out.bias.copy_(torch.tensor([0.0, 2.0, -1.0, 0.5, 3.0, -2.0]))
 
 
 # --------------------------------------------------------------------------- the TD target
@@ -115,7 +115,7 @@ def test_learn_minimises_summed_huber_of_td_error_against_the_target_network(pre
     reference_opt.step()
 
     target_before = params(agent.target)
-    loss, q_mean = agent.learn(batch)
+    loss, q_mean, _ = agent.learn(batch)
     assert loss.shape == () and not loss.requires_grad
     assert q_mean.shape == () and not q_mean.requires_grad
     torch.testing.assert_close(loss, expected.detach(), rtol=1e-5, atol=1e-6)
@@ -142,8 +142,8 @@ def test_discount_zero_ignores_the_next_state(precision):
         agent = copy.deepcopy(base)
         batch = make_batch(seed=3, returns=(1.0, -0.5), discounts=(0.0, 0.0), actions=(1, 4), next_states=nxt)
         results.append((agent.learn(batch), params(agent.online)))
-    (loss_a, q_a), after_a = results[0]
-    (loss_b, q_b), after_b = results[1]
+    (loss_a, q_a, _), after_a = results[0]
+    (loss_b, q_b, _), after_b = results[1]
     assert torch.equal(loss_a, loss_b) and torch.equal(q_a, q_b)
     assert all_equal(after_a, after_b)
 
@@ -154,7 +154,7 @@ def test_discount_zero_loss_is_huber_of_return_minus_q():
     with torch.no_grad():
         q = agent.online(torch.as_tensor(batch.states))[torch.arange(2), torch.as_tensor(batch.actions)]
     expected = huber(torch.as_tensor(batch.returns) - q).sum()
-    loss, _ = agent.learn(batch)
+    loss = agent.learn(batch).loss
     torch.testing.assert_close(loss, expected, rtol=1e-5, atol=1e-6)
 
 
@@ -254,11 +254,11 @@ def test_epsilon_zero_is_the_argmax_of_the_q_values():
     # Random-noise states all get nearly the same features, so give the head rows that pick
     # out each state's own (centred) features: then the greedy action varies with the state.
     with torch.no_grad():
-        f = agent.online.torso(torch.as_tensor(obs))
+        f = agent.online.features(torch.as_tensor(obs))
         centred = f - f.mean(dim=0)
         w = centred[:A] / centred[:A].norm(dim=1, keepdim=True)
-        agent.online.head.linear.weight.copy_(100.0 * w)
-        agent.online.head.linear.bias.copy_(-100.0 * w @ f.mean(dim=0))
+        agent.online.head.out.weight.copy_(100.0 * w)
+        agent.online.head.out.bias.copy_(-100.0 * w @ f.mean(dim=0))
         q = agent.online(torch.as_tensor(obs))
     greedy = q.argmax(dim=1).numpy()
     assert len(set(greedy.tolist())) > 2  # the greedy action depends on the state
@@ -323,8 +323,8 @@ def _advance(agent: Agent) -> None:
 
 def _assert_same_future(a: Agent, b: Agent) -> None:
     batch = make_batch(seed=30, returns=(-1.5, 0.7), discounts=(0.99, 0.99), actions=(4, 1))
-    loss_a, q_a = a.learn(batch)
-    loss_b, q_b = b.learn(batch)
+    loss_a, q_a, _ = a.learn(batch)
+    loss_b, q_b, _ = b.learn(batch)
     assert torch.equal(loss_a, loss_b) and torch.equal(q_a, q_b)
     assert all_equal(params(a.online), params(b.online))
     assert all_equal(params(a.target), params(b.target))
@@ -369,8 +369,8 @@ def test_state_dict_in_memory_gives_an_independent_agent():
               for x, y in zip(a.optimizer.state[pa].values(), b.optimizer.state[pb].values(), strict=True)]
     assert not any(shared), "b's RMSProp averages are a's tensors"
     batch = make_batch(seed=30, returns=(-1.5, 0.7), discounts=(0.99, 0.99), actions=(4, 1))
-    loss_a, _ = a.learn(batch)
-    loss_b, _ = b.learn(batch)
+    loss_a = a.learn(batch).loss
+    loss_b = b.learn(batch).loss
     assert torch.equal(loss_a, loss_b)
     assert all_equal(params(a.online), params(b.online))
 
@@ -378,7 +378,7 @@ def test_state_dict_in_memory_gives_an_independent_agent():
 def test_state_dict_holds_what_a_checkpoint_needs():
     agent = make_agent(seed=0)
     state = agent.state_dict()
-    assert set(state) == {"online", "target", "optimizer", "rng"}
+    assert set(state) == {"online", "target", "optimizer", "rng", "generator"}
     assert state["rng"] == agent.rng.bit_generator.state
     # The RNG state is a snapshot: drawing afterwards does not change it.
     before = copy.deepcopy(state["rng"])

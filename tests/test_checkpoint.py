@@ -113,8 +113,8 @@ def test_agent_state_survives_a_checkpoint_bit_for_bit(tmp_path):
     save_checkpoint(tmp_path / "c.pt", {"agent": a.state_dict()})
     b = Agent(6, make_config(overrides={"seed": 1}), cpu)
     b.load_state_dict(load_checkpoint(tmp_path / "c.pt")["agent"])
-    loss_a, _ = a.learn(batch(1))
-    loss_b, _ = b.learn(batch(1))
+    loss_a = a.learn(batch(1)).loss
+    loss_b = b.learn(batch(1)).loss
     assert torch.equal(loss_a, loss_b)
     for x, y in zip(a.online.parameters(), b.online.parameters(), strict=True):
         assert torch.equal(x, y)

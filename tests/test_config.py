@@ -118,6 +118,7 @@ UNIT_SUFFIXES = ("_frames", "_steps", "_updates")
 # int fields that count something other than frames, agent steps or updates (or are not counts)
 UNITLESS_INTS = {
     "seed",  # an identifier, not a count
+    "n_step",  # transitions per return (agent steps): the literature's name, whose unit it already says
     "num_envs",  # environments
     "batch_size",  # transitions per minibatch
     "eval_episodes",  # episodes

@@ -14,7 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from atari_dqn.networks import NatureTorso, QHead, QNetwork, cpu_has_bf16, use_bf16
+from atari_dqn.networks import NatureTorso, PlainHead, QNetwork, cpu_has_bf16, use_bf16
 
 B = 2  # tiny batches: the machine is shared
 
@@ -26,7 +26,7 @@ def _frames(batch: int = B, seed: int = 0) -> torch.Tensor:
 
 def _layers(net: QNetwork) -> list[nn.Module]:
     """The network's modules in forward order, containers left out."""
-    return [m for m in net.modules() if not isinstance(m, (nn.Sequential, NatureTorso, QHead, QNetwork))]
+    return [m for m in net.modules() if not isinstance(m, (nn.Sequential, NatureTorso, PlainHead, QNetwork))]
 
 
 # --------------------------------------------------------------------------- architecture
@@ -49,7 +49,8 @@ def test_layers_are_exactly_the_nature_architecture(num_actions):
     assert (head.in_features, head.out_features) == (512, num_actions)
     assert fc.bias is not None and head.bias is not None
     assert net.num_actions == num_actions
-    assert net.torso.out_features == 512
+    assert net.torso.out_features == 7 * 7 * 64  # the torso is the three convolutions
+    assert net.head.hidden_features == 512  # the head owns the 512-unit layer
 
 
 def test_intermediate_shapes_84_to_20_to_9_to_7():
@@ -80,16 +81,16 @@ def test_output_shape_and_dtype_for_uint8_input(num_actions):
 #   conv2: 32 in, 64 out, 4x4: 32 * 64 * 4 * 4  + 64  =    32,768 +  64 =    32,832
 #   conv3: 64 in, 64 out, 3x3: 64 * 64 * 3 * 3  + 64  =    36,864 +  64 =    36,928
 #   fc:    7 * 7 * 64 = 3,136 in, 512 out: 3,136 * 512 + 512 = 1,605,632 + 512 = 1,606,144
-#   torso total: 8,224 + 32,832 + 36,928 + 1,606,144 = 1,684,128
-#   head:  512 * A + A = 513 * A
+#   torso (the convs): 8,224 + 32,832 + 36,928 = 77,984
+#   head:  fc 1,606,144 + 512 * A + A = 1,606,144 + 513 * A
 #   A = 6:  1,684,128 + 3,078 = 1,687,206
 #   A = 18: 1,684,128 + 9,234 = 1,693,362
 @pytest.mark.parametrize("num_actions,expected", [(6, 1_687_206), (18, 1_693_362)])
 def test_parameter_count_by_hand(num_actions, expected):
     net = QNetwork(num_actions)
     assert sum(p.numel() for p in net.parameters()) == expected
-    assert sum(p.numel() for p in net.torso.parameters()) == 1_684_128
-    assert sum(p.numel() for p in net.head.parameters()) == 513 * num_actions
+    assert sum(p.numel() for p in net.torso.parameters()) == 77_984
+    assert sum(p.numel() for p in net.head.parameters()) == 1_606_144 + 513 * num_actions
     assert all(p.requires_grad for p in net.parameters())
 
 
@@ -125,7 +126,7 @@ def test_uint8_255_equals_float_one_past_the_scaling():
         out = net(white)
         # Bypass the scaling: feed 1.0 straight into the convolutions.
         ones = torch.ones(1, 4, 84, 84)
-        past_scaling = net.head(net.torso.fc(net.torso.convs(ones)))
+        past_scaling = net.head.values(net.head.hidden(net.torso.convs(ones)))
         black = net(torch.zeros(1, 4, 84, 84, dtype=torch.uint8))
     torch.testing.assert_close(out, past_scaling, rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(out, _reference_forward(net, ones), rtol=1e-5, atol=1e-6)
@@ -231,3 +232,99 @@ def test_cpu_has_bf16_reads_the_cpu_flags(tmp_path, flags, expected):
     info.write_text(f"processor\t: 0\nmodel name\t: test\nflags\t\t: {flags}\n\n")
     assert cpu_has_bf16(str(info)) is expected
     assert cpu_has_bf16(str(tmp_path / "missing")) is False
+
+
+# --------------------------------------------------------------------------- the successors' heads
+from types import SimpleNamespace  # noqa: E402
+
+from atari_dqn.config import make_config  # noqa: E402
+from atari_dqn.networks import DuelingHead, NoisyLinear, build_network  # noqa: E402
+
+
+def test_dueling_head_is_value_plus_centred_advantage_by_hand():
+    head = DuelingHead(8, 3)
+    hidden = torch.randn(2, 1024)
+    with torch.no_grad():
+        v = head.value_out(hidden[:, :512])  # (2, 1)
+        a = head.advantage_out(hidden[:, 512:])  # (2, 3)
+        q = head.values(hidden)
+    for i in range(2):
+        for j in range(3):
+            expected = v[i, 0] + a[i, j] - (a[i, 0] + a[i, 1] + a[i, 2]) / 3
+            assert q[i, j].item() == pytest.approx(expected.item(), abs=1e-6)
+    # The advantages are centred: the mean Q over actions is V itself.
+    torch.testing.assert_close(q.mean(dim=1), v[:, 0])
+
+
+def test_dueling_network_scales_the_gradient_into_the_torso_by_one_over_root_two():
+    torch.manual_seed(0)
+    net = QNetwork(4, dueling=True)
+    x = _frames(1)
+    features = net.torso(x).detach().requires_grad_(True)
+    net.head.values(net.head.hidden(features)).sum().backward()
+    unscaled = features.detach().requires_grad_(True)  # the same values, without the head's hook
+    hidden = torch.cat([net.head.value_hidden(unscaled), net.head.advantage_hidden(unscaled)], dim=1)
+    net.head.values(hidden).sum().backward()
+    torch.testing.assert_close(features.grad, unscaled.grad / math.sqrt(2.0))
+
+
+def test_noisy_layer_noise_shapes_factorization_and_mean_weights():
+    layer = NoisyLinear(5, 3, sigma0=0.5)
+    assert layer.weight_sigma.shape == (3, 5) and layer.bias_sigma.shape == (3,)
+    assert torch.allclose(layer.weight_sigma, torch.full((3, 5), 0.5 / math.sqrt(5)))
+    bound = 1 / math.sqrt(5)
+    assert layer.weight_mu.abs().max() <= bound and layer.bias_mu.abs().max() <= bound
+    g = torch.Generator().manual_seed(1)
+    layer.reset_noise(g)
+    assert layer.noise_in.shape == (5,) and layer.noise_out.shape == (3,)  # p + q draws, not p * q
+    # f(x) = sgn(x) sqrt|x| of standard normals, drawn in that order from the generator.
+    raw = torch.randn(5, generator=torch.Generator().manual_seed(1))
+    torch.testing.assert_close(layer.noise_in, raw.sign() * raw.abs().sqrt())
+    x = torch.randn(4, 5)
+    eps_w = torch.outer(layer.noise_out, layer.noise_in)
+    expected = x @ (layer.weight_mu + layer.weight_sigma * eps_w).T + layer.bias_mu + layer.bias_sigma * layer.noise_out
+    torch.testing.assert_close(layer(x), expected)
+    noisy_out = layer(x)
+    layer.reset_noise(g)
+    assert not torch.allclose(layer(x), noisy_out)  # fresh noise, a different output
+    layer.noise = False  # the mean weights: deterministic, whatever the noise
+    mean = layer(x)
+    layer.reset_noise(g)
+    torch.testing.assert_close(layer(x), mean)
+    torch.testing.assert_close(mean, x @ layer.weight_mu.T + layer.bias_mu)
+    assert set(layer.state_dict()) == {"weight_mu", "weight_sigma", "bias_mu", "bias_sigma"}  # noise not saved
+
+
+def test_noisy_network_eval_mode_follows_noisy_eval():
+    for setting, noise_in_eval in (("noise", True), ("mean", False)):
+        net = build_network(make_config("noisy", {"noisy_eval": setting, "precision": "fp32"}), 6)
+        assert net.noisy and len(net.noisy_layers) == 2
+        assert net.noise_on and all(layer.noise for layer in net.noisy_layers)
+        net.eval()
+        assert net.noise_on is noise_in_eval
+        assert all(layer.noise is noise_in_eval for layer in net.noisy_layers)
+        net.train()
+        assert all(layer.noise for layer in net.noisy_layers)
+
+
+@pytest.mark.parametrize("agent,dueling,noisy", [("nature", False, False), ("dueling", True, False),
+                                                 ("noisy", False, True)])
+def test_build_network_makes_the_configured_head(agent, dueling, noisy):
+    net = build_network(make_config(agent, {"precision": "fp32"}), 6)
+    assert isinstance(net.head, DuelingHead if dueling else PlainHead)
+    assert net.noisy is noisy
+    assert net(_frames()).shape == (B, 6)
+    assert net.features(_frames()).shape == (B, 1024 if dueling else 512)
+
+
+def test_weights_saved_before_the_head_owned_the_hidden_layer_still_load():
+    """atari-dqn 0.1 and 0.2 named the 512-unit layer torso.fc.0 and the output head.linear."""
+    net = QNetwork(6)
+    renamed = {"head.hidden_layer.0.weight": "torso.fc.0.weight", "head.hidden_layer.0.bias": "torso.fc.0.bias",
+               "head.out.weight": "head.linear.weight", "head.out.bias": "head.linear.bias"}
+    old = {renamed.get(k, k): v.clone() for k, v in net.state_dict().items()}
+    fresh = QNetwork(6)
+    fresh.load_state_dict(old)
+    x = _frames()
+    with torch.no_grad():
+        torch.testing.assert_close(fresh(x), net(x))

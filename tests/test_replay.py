@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 
 from atari_dqn.replay import Batch, ReplayMemory
+from atari_dqn.samplers import PrioritizedSampler
 
 HISTORY = 4
 FRAME_SHAPE = (3, 3)
@@ -203,9 +204,15 @@ class Sim:
 
 # --------------------------------------------------------------------------- checks
 def make_memory(capacity: int = 4000, streams: int = 1, n_step: int = 1, gamma: float = 0.5,
-                seed: int = 0) -> ReplayMemory:
+                seed: int = 0, prioritized: bool = False) -> ReplayMemory:
+    """A memory on tiny frames; `prioritized`: drawn by a sum tree (all at max priority, so the
+    draws differ from uniform ones but every check of what a sample holds still applies)."""
+    sampler = PrioritizedSampler(capacity // streams * streams) if prioritized else None
     return ReplayMemory(capacity, streams, FRAME_SHAPE, history=HISTORY, gamma=gamma, n_step=n_step,
-                        seed=seed)
+                        seed=seed, sampler=sampler)
+
+
+SAMPLERS = pytest.mark.parametrize("prioritized", [False, True], ids=["uniform", "prioritized"])
 
 
 def check_batch(sim: Sim, batch: Batch, batch_size: int) -> list[tuple[int, int, int]]:
@@ -280,11 +287,12 @@ def test_simulator_frames_are_unique_and_decodable():
     assert keys[0] == (0, 0, -3)
 
 
+@SAMPLERS
 @pytest.mark.parametrize("zero_history", [True, False, None], ids=["zeros", "real", "mixed"])
 @pytest.mark.parametrize("n_step", [1, 3])
-def test_sampled_stacks_are_the_true_observations(zero_history, n_step):
+def test_sampled_stacks_are_the_true_observations(zero_history, n_step, prioritized):
     """Invariant 1: states/next_states are exactly what the env showed, from the very first step on."""
-    mem = make_memory(capacity=4000, streams=3, n_step=n_step)
+    mem = make_memory(capacity=4000, streams=3, n_step=n_step, prioritized=prioritized)
     sim = Sim(mem, seed=1, lengths=(1, 9), p_life_loss=0.1, zero_history=zero_history)
     seen = Counter()
     for _ in range(80):  # sample after every step: right after starts, ends and resets too
@@ -294,10 +302,11 @@ def test_sampled_stacks_are_the_true_observations(zero_history, n_step):
     assert all(any(key == (s, 0) for key in seen) for s in range(3))
 
 
+@SAMPLERS
 @pytest.mark.parametrize("streams, n_step", [(1, 1), (1, 3), (3, 1), (3, 3)])
-def test_wrap_around_never_uses_overwritten_frames(streams, n_step):
+def test_wrap_around_never_uses_overwritten_frames(streams, n_step, prioritized):
     """Invariant 2: a small memory wraps many times; samples only come from the newest frames."""
-    mem = make_memory(capacity=11 * streams, streams=streams, n_step=n_step)
+    mem = make_memory(capacity=11 * streams, streams=streams, n_step=n_step, prioritized=prioritized)
     m = mem.slots_per_stream
     sim = Sim(mem, seed=2, lengths=(1, 7), p_life_loss=0.1)
     for _ in range(300):  # about 30 wraps
@@ -448,13 +457,16 @@ def test_uniform_over_sampleable_transitions():
     assert chi2 < dof + 6 * np.sqrt(2 * dof)
 
 
-def test_state_dict_round_trip_gives_identical_samples():
+@SAMPLERS
+def test_state_dict_round_trip_gives_identical_samples(prioritized):
     """Invariant 8: a restored memory (through pickle, as a checkpoint would) samples identically."""
-    args = dict(capacity=3 * 30, streams=3, n_step=3)
+    args = dict(capacity=3 * 30, streams=3, n_step=3, prioritized=prioritized)
     mem = make_memory(**args, seed=8)
     sim = Sim(mem, seed=8, lengths=(1, 10), p_life_loss=0.1)
     sim.run(70)
-    mem.sample(32), mem.sample(17)  # move the RNG off its seed
+    batch = mem.sample(32)
+    mem.update_priorities(batch, np.arange(32) / 7.0)  # uneven priorities (ignored by a uniform sampler)
+    mem.sample(17)  # move the RNG off its seed
     restored = make_memory(**args, seed=123)
     restored.load_state_dict(pickle.loads(pickle.dumps(mem.state_dict())))
     assert len(restored) == len(mem)

@@ -141,7 +141,7 @@ def test_a_nan_loss_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path, c
     trainer.run(until_steps=500)
     good = trainer.save_checkpoint()
     learn = trainer.agent.learn
-    trainer.agent.learn = lambda batch: (torch.tensor(float("nan")), learn(batch)[1])
+    trainer.agent.learn = lambda batch: learn(batch)._replace(loss=torch.tensor(float("nan")))
     with pytest.raises(UserError, match="NaN or infinite.*last good checkpoint is .*" + good.name):
         trainer.run()
     assert complete_checkpoints(tmp_path) == [good]

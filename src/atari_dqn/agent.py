@@ -1,11 +1,17 @@
-"""The DQN agent: act epsilon-greedily, learn from a minibatch, copy the target network.
+"""The DQN agent and its successors: act, learn from a minibatch, copy the target network.
 
-The update of Mnih et al. 2015, Algorithm 1:
+The update of Mnih et al. 2015, Algorithm 1, with the successors as switches of the config:
 
-    y = r + gamma^n * max_a' Q_target(s', a')      (y = r at a terminal: its discount is 0)
-    loss = sum over the minibatch of Huber(y - Q(s, a))
-    one DeepMind RMSProp step on the online network
+    y = r + gamma^n * max_a' Q_target(s', a')          (y = r at a terminal: its discount is 0)
+        double:     Q_target(s', argmax_a' Q_online(s', a'))        (van Hasselt et al. 2016)
+        munchausen: r + alpha * clip(tau log pi(a|s), l0, 0)
+                      + gamma * sum_a' pi(a'|s') (Q_target(s', a') - tau log pi(a'|s')),
+                    pi = softmax(Q_target / tau)                      (Vieillard et al. 2020)
+    loss = sum over the minibatch of w_i * Huber(y_i - Q(s_i, a_i))   (w = 1 unless prioritized)
+    one optimizer step on the online network (its gradient clipped when max_grad_norm > 0)
 
+The network (plain or dueling head, noisy or not) comes from `networks.build_network`, the
+sampling (and so the weights w) from the replay memory's sampler, n from the memory's returns.
 The Huber loss is the paper's clipping of the TD error to [-1, 1]: its gradient is the clipped
 error. It is summed, not averaged, over the minibatch, as DeepMind's released code did.
 """
@@ -13,76 +19,107 @@ error. It is summed, not averaged, over the minibatch, as DeepMind's released co
 from __future__ import annotations
 
 import copy
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
 from atari_dqn.config import Config
-from atari_dqn.networks import QNetwork, use_bf16
-from atari_dqn.optimizers import DeepMindRMSprop
+from atari_dqn.networks import QNetwork, build_network
+from atari_dqn.optimizers import check_state, make_optimizer
 from atari_dqn.replay import Batch
 
 
 @torch.no_grad()
 def epsilon_greedy(network: QNetwork, observations: np.ndarray, epsilon: float, rng: np.random.Generator,
-                   device: torch.device) -> np.ndarray:
+                   device: torch.device, generator: torch.Generator | None = None) -> np.ndarray:
     """A random action with probability epsilon, else the greedy one; all K envs in one forward pass.
 
+    A noisy network draws fresh noise (from `generator`) for each call: one sample for the K envs.
     The forward pass is skipped when every env explores (the random start of training).
     """
     count = len(observations)
     explore = rng.random(count) < epsilon
     actions = rng.integers(0, network.num_actions, size=count)
+    if network.noise_on:
+        network.reset_noise(generator)
     if not explore.all():
         greedy = network(torch.as_tensor(observations, device=device)).argmax(dim=1).cpu().numpy()
         actions = np.where(explore, actions, greedy)
     return actions
 
 
+class Learned(NamedTuple):
+    """What one update reports, as tensors on the agent's device (nothing synced)."""
+
+    loss: torch.Tensor  # the minibatch's (weighted) summed Huber loss
+    mean_q: torch.Tensor  # mean Q of the taken actions
+    priorities: torch.Tensor  # (B,) |y - Q(s, a)|: each sample's new priority
+
+
 class Agent:
-    """Online and target Q-networks, the optimizer, and the exploration RNG."""
+    """Online and target Q-networks, the optimizer, and the agent's own random generators."""
 
     def __init__(self, num_actions: int, config: Config, device: torch.device) -> None:
         self.num_actions = num_actions
         self.device = device
+        self.config = config
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(config.seed)
-            self.online = QNetwork(num_actions, config.history_frames,
-                                   bf16=use_bf16(config.precision, device)).to(device)
+            self.online = build_network(config, num_actions, device)
         self.target = copy.deepcopy(self.online).requires_grad_(False)
-        self.optimizer = DeepMindRMSprop(
-            self.online.parameters(), lr=config.learning_rate,
-            gradient_momentum=config.rmsprop_gradient_momentum,
-            squared_gradient_momentum=config.rmsprop_squared_gradient_momentum,
-            min_squared_gradient=config.rmsprop_min_squared_gradient, centered=config.rmsprop_centered)
+        self.optimizer = make_optimizer(self.online.parameters(), config)
         self._optimizer_settings = [{k: v for k, v in group.items() if k != "params"}
                                     for group in self.optimizer.param_groups]
-        self.rng = np.random.default_rng([config.seed, 1])
+        self.rng = np.random.default_rng([config.seed, 1])  # exploration
+        self.generator = torch.Generator(device=device).manual_seed(config.seed + 7_919)  # noise
 
     # ----------------------------------------------------------------- acting
     def act(self, observations: np.ndarray, epsilon: float) -> np.ndarray:
         """One epsilon-greedy action per observation (K, history, 84, 84), in one forward pass."""
-        return epsilon_greedy(self.online, observations, epsilon, self.rng, self.device)
+        return epsilon_greedy(self.online, observations, epsilon, self.rng, self.device, self.generator)
 
     # ----------------------------------------------------------------- learning
-    def learn(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
-        """One gradient step on `batch`; returns (loss, mean Q of the taken actions), unsynced."""
+    def learn(self, batch: Batch) -> Learned:
+        """One gradient step on `batch`; returns the loss, the mean Q and the new priorities, unsynced."""
         to = lambda a: torch.as_tensor(a, device=self.device)  # noqa: E731
         states, next_states = to(batch.states), to(batch.next_states)
         actions, returns, discounts = to(batch.actions), to(batch.returns), to(batch.discounts)
+        if self.online.noisy:  # fresh noise for this update, independent in the two networks
+            self.online.reset_noise(self.generator)
+            self.target.reset_noise(self.generator)
 
         q_taken = self.online(states).gather(1, actions[:, None]).squeeze(1)
         with torch.no_grad():
-            next_value = self.target(next_states).max(dim=1).values
-            targets = returns + discounts * next_value
-        loss = F.huber_loss(q_taken, targets, reduction="sum", delta=1.0)
+            targets = self.targets(states, actions, returns, discounts, next_states)
+        per_sample = F.huber_loss(q_taken, targets, reduction="none", delta=1.0)
+        loss = per_sample.sum() if batch.weights is None else (to(batch.weights) * per_sample).sum()
 
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        if self.config.max_grad_norm > 0:
+            torch.nn.utils.clip_grad_norm_(self.online.parameters(), self.config.max_grad_norm)
         self.optimizer.step()
-        return loss.detach(), q_taken.detach().mean()
+        q_taken = q_taken.detach()
+        return Learned(loss.detach(), q_taken.mean(), (targets - q_taken).abs())
+
+    def targets(self, states: torch.Tensor, actions: torch.Tensor, returns: torch.Tensor,
+                discounts: torch.Tensor, next_states: torch.Tensor) -> torch.Tensor:
+        """The bootstrap targets y of the module docstring: the target rule chosen by the config."""
+        c = self.config
+        next_q = self.target(next_states)
+        if c.munchausen:
+            tau = c.munchausen_tau
+            log_pi_next = F.log_softmax(next_q / tau, dim=1)
+            soft_next = (log_pi_next.exp() * (next_q - tau * log_pi_next)).sum(dim=1)
+            log_pi = F.log_softmax(self.target(states) / tau, dim=1).gather(1, actions[:, None]).squeeze(1)
+            bonus = c.munchausen_alpha * (tau * log_pi).clamp(min=c.munchausen_clip, max=0.0)
+            return returns + bonus + discounts * soft_next
+        if c.double:
+            best = self.online(next_states).argmax(dim=1, keepdim=True)
+            return returns + discounts * next_q.gather(1, best).squeeze(1)
+        return returns + discounts * next_q.max(dim=1).values
 
     def sync_target(self) -> None:
         """Copy the online weights into the target network."""
@@ -95,21 +132,20 @@ class Agent:
             "target": self.target.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "rng": self.rng.bit_generator.state,
+            "generator": self.generator.get_state(),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.online.load_state_dict(state["online"])
         self.target.load_state_dict(state["target"])
         self.optimizer.load_state_dict(copy.deepcopy(state["optimizer"]))  # never share tensors
-        # torch checks neither the shapes of the optimizer's state nor its settings: a wrong one
-        # would fail (or silently change the update) only later, inside the loop.
         for group, saved in zip(self.optimizer.param_groups, self._optimizer_settings):
-            if {key: group[key] for key in saved} != saved:
+            if {key: group.get(key) for key in saved} != saved:
                 raise ValueError("the optimizer settings in the checkpoint differ from the run's config")
-            for p in group["params"]:
-                if self.optimizer.state[p] and set(self.optimizer.state[p]) != self.optimizer.STATE_KEYS:
-                    raise ValueError(f"optimizer state holds {sorted(self.optimizer.state[p])}")
-                for name, value in self.optimizer.state[p].items():
-                    if not isinstance(value, torch.Tensor) or value.shape != p.shape:
-                        raise ValueError(f"optimizer state {name} does not fit its parameter")
+        check_state(self.optimizer)
         self.rng.bit_generator.state = state["rng"]
+        if "generator" in state:  # checkpoints of atari-dqn 0.2 have none (and no noise to restore)
+            generator = state["generator"]
+            if not isinstance(generator, torch.Tensor) or generator.dtype != torch.uint8:
+                raise ValueError("the agent's generator state is not a byte tensor")
+            self.generator.set_state(generator)

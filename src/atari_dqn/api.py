@@ -95,6 +95,8 @@ def train(config: Config, run_dir: str | Path | None = None, *, device: str | to
                 raise UserError(_existing_run_message(run_dir))
             _clear_run_dir(run_dir)
         log(start_line(config, device, run_dir))
+        for warning in config.warnings():
+            log(f"warning: {warning}")
         return Trainer(config, run_dir, device, progress=progress, tensorboard=tensorboard).run()
 
 
@@ -103,8 +105,9 @@ def start_line(config: Config, device: torch.device, run_dir: Path) -> str:
     from atari_dqn.games import display_name
     from atari_dqn.replay import memory_bytes
 
-    gigabytes = memory_bytes(config.replay_capacity_steps, config.num_envs) / 1e9
-    return (f"training {display_name(config.game)} ({config.preset} preset, {config.protocol} protocol) for "
+    gigabytes = memory_bytes(config.replay_capacity_steps, config.num_envs,
+                             prioritized=config.replay == "prioritized") / 1e9
+    return (f"training {display_name(config.game)} ({config.preset} agent, {config.protocol} protocol) for "
             f"{config.total_frames:,} frames ({config.total_frames // config.action_repeat_frames:,} agent steps) "
             f"on {device}, {config.num_envs} envs, replay memory {config.replay_capacity_steps:,} transitions "
             f"({gigabytes:.2f} GB); run directory {run_dir}")
@@ -175,7 +178,7 @@ class Policy:
     def features_and_q_values(self, observations: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The last hidden layer (K, 512) and Q(s, a) (K, num_actions) of a batch of observations."""
         features = self.network.features(torch.as_tensor(observations, device=self.device))
-        return features.float().cpu().numpy(), self.network.head(features).float().cpu().numpy()
+        return features.float().cpu().numpy(), self.network.head.values(features).float().cpu().numpy()
 
     def act(self, observations: np.ndarray, epsilon: float = 0.0, rng: np.random.Generator | None = None
             ) -> np.ndarray:
@@ -190,7 +193,7 @@ def load_policy(path: str | Path, device: str | torch.device = "auto") -> Policy
     (its model.safetensors, or its newest checkpoint when that is newer: a resumed run killed
     with -9). Damaged or foreign files raise UserError naming them; nothing in them is run."""
     from atari_dqn.games import normalize_game
-    from atari_dqn.networks import QNetwork, use_bf16
+    from atari_dqn.networks import build_network
 
     path = Path(path)
     device = resolve_device(device)
@@ -199,13 +202,20 @@ def load_policy(path: str | Path, device: str | torch.device = "auto") -> Policy
         config = config.replace(game=normalize_game(config.game))
     except UserError as e:
         raise UserError(f"{source}: {e}") from None
-    network = QNetwork(num_actions, config.history_frames, bf16=use_bf16(config.precision, device))
+    network = build_network(config, num_actions, device)
     try:
         network.load_state_dict(tensors)
     except (RuntimeError, TypeError, AttributeError, KeyError, ValueError):
-        raise UserError(f"{source}: the weights do not fit a Nature Q-network with {num_actions} actions") from None
-    network.to(device).eval()
+        raise UserError(f"{source}: the weights do not fit the {describe_network(config)} its config describes, "
+                        f"with {num_actions} actions") from None
+    network.eval()
     return Policy(network, config, num_actions, source, frames, updates, device, note)
+
+
+def describe_network(config: Config) -> str:
+    """`Nature Q-network`, `dueling noisy Q-network`, ...: what build_network makes of `config`."""
+    kinds = [name for name, on in (("dueling", config.dueling), ("noisy", config.noisy)) if on]
+    return f"{' '.join(kinds) or 'Nature'} Q-network"
 
 
 def evaluate(policy: Policy | str | Path, *, episodes: int | None = None, epsilon: float | None = None,

@@ -21,6 +21,7 @@ from atari_dqn.agent import Agent
 from atari_dqn.config import Config, make_config
 from atari_dqn.envs import make_env
 from atari_dqn.replay import ReplayMemory
+from atari_dqn.samplers import PrioritizedSampler
 
 BENCH_BATCH = 32
 
@@ -38,7 +39,10 @@ def _rate(fn: Callable[[], int], seconds: float, warmup: int = 3) -> float:
 
 
 def _random_replay(config: Config, capacity: int, fill_steps: int, rng: np.random.Generator) -> ReplayMemory:
-    replay = ReplayMemory(capacity, config.num_envs, history=config.history_frames, gamma=config.gamma)
+    from atari_dqn.train import make_replay
+
+    replay = make_replay(config.replace(replay_capacity_steps=capacity, replay_start_steps=min(
+        capacity, config.replay_start_steps), batch_size=min(config.batch_size, capacity)), config.num_envs)
     streams = np.arange(config.num_envs)
     frames = rng.integers(0, 256, size=(64, config.num_envs, 84, 84), dtype=np.uint8)
     replay.add_first(streams, np.repeat(frames[0][:, None], config.history_frames, axis=1))
@@ -49,17 +53,33 @@ def _random_replay(config: Config, capacity: int, fill_steps: int, rng: np.rando
     return replay
 
 
-def run_bench(game: str, *, device: torch.device, num_envs: int | None = None, seconds: float = 10.0
-              ) -> dict[str, Any]:
-    """Measure every part, then the whole loop; returns a flat dict of numbers and facts."""
+def _sampler_us(config: Config, slots: int, rng: np.random.Generator, seconds: float) -> float:
+    """Microseconds to draw a minibatch from a full prioritized sum tree of `slots` leaves and give
+    the drawn slots new priorities: the part of an update that prioritized replay adds."""
+    sampler = PrioritizedSampler(slots, config.priority_alpha, config.priority_epsilon)
+    sampler.tree.set_all(rng.random(slots) + 0.01)
+    batch = config.batch_size
+
+    def draw_and_update() -> int:
+        total = sampler.tree.total
+        flat = sampler.tree.find((np.arange(batch) + rng.random(batch)) * (total / batch))
+        sampler.update(flat, rng.random(batch))
+        return 1
+
+    return 1e6 / _rate(draw_and_update, seconds)
+
+
+def run_bench(game: str, *, device: torch.device, num_envs: int | None = None, seconds: float = 10.0,
+              preset: str = "nature") -> dict[str, Any]:
+    """Measure every part of the agent `preset`, then the whole loop; a flat dict of numbers and facts."""
     overrides: dict[str, Any] = {"game": game}
     if num_envs is not None:
         overrides["num_envs"] = num_envs
-    config = make_config("nature", overrides)
+    config = make_config(preset, overrides)
     k = config.num_envs
     rng = np.random.default_rng(0)
     report: dict[str, Any] = {
-        "game": game, "num_envs": k, "device": str(device), "torch": torch.__version__,
+        "agent": preset, "game": game, "num_envs": k, "device": str(device), "torch": torch.__version__,
         "torch_threads": torch.get_num_threads(), "cpu_count": os.cpu_count(), "machine": platform.machine(),
         "batch_size": BENCH_BATCH, "update_period_steps": config.update_period_steps,
     }
@@ -77,7 +97,9 @@ def run_bench(game: str, *, device: torch.device, num_envs: int | None = None, s
     env.close()
 
     # Replay memory: bytes per transition at full Nature size (allocated, not touched), sampling.
-    full = ReplayMemory(config.replay_capacity_steps, k, history=config.history_frames)
+    from atari_dqn.train import make_replay
+
+    full = make_replay(config, k)
     report["replay_bytes_per_transition"] = full.nbytes() / config.replay_capacity_steps
     del full
     replay = _random_replay(config, 200_000, 20_000, rng)
@@ -94,12 +116,16 @@ def run_bench(game: str, *, device: torch.device, num_envs: int | None = None, s
         del fp32
     observations = batch.states[:1].repeat(k, axis=0)
     report["act_us"] = 1e6 / _rate(lambda: (agent.act(observations, 0.0), 1)[1], seconds / 2)
+    if config.replay == "prioritized":  # at the full memory's size: the tree's depth is what costs
+        report["sampler_us"] = _sampler_us(config, config.replay_capacity_steps // k * k, rng, seconds / 2)
+        report["sampler_share_of_update"] = report["sampler_us"] * report["updates_per_s"] / 1e6
 
     # The whole training loop at the paper's replay ratio, after a short random warm-up.
     from atari_dqn.train import Trainer
 
     warmup_steps = 2_000
     loop_config = config.replace(replay_capacity_steps=100_000, replay_start_steps=warmup_steps,
+                                 batch_size=min(config.batch_size, warmup_steps),
                                  total_frames=10**12, eval_period_frames=0, checkpoint_period_frames=10**12,
                                  heldout_states=100)
     with tempfile.TemporaryDirectory() as tmp:
@@ -125,7 +151,7 @@ def format_report(report: dict[str, Any]) -> str:
     lines = []
     for key, value in report.items():
         text = f"{value:,.1f}" if isinstance(value, float) else str(value)
-        if key == "loop_efficiency":
+        if key in ("loop_efficiency", "sampler_share_of_update"):
             text = f"{value:.2f}"
         lines.append(f"{key:30s} {text}")
     return "\n".join(lines)

@@ -96,8 +96,10 @@ def build_parser() -> argparse.ArgumentParser:
                        epilog="Every setting, with its default and unit: 'atari-dqn settings' or docs/settings.md; "
                               "change any with --set KEY=VALUE.")
     p.add_argument("--game", help="any ALE game, e.g. DemonAttack, pong, ALE/Breakout-v5 (default DemonAttack)")
-    p.add_argument("--preset", help="nature (Mnih et al. 2015, Extended Data Table 1; default nature) or report "
-                                    "(the student report 'Playing ATARI with Reinforcement Learning' on DemonAttack)")
+    p.add_argument("--agent", "--preset", dest="preset", metavar="AGENT",
+                   help="the settings to start from: nature (Mnih et al. 2015, the default); report (the student "
+                        "report 'Playing ATARI with Reinforcement Learning' on DemonAttack); double, dueling, "
+                        "prioritized, noisy or mdqn ('atari-dqn agents' says what each is)")
     p.add_argument("--frames", type=_frame_count,
                    help="training length in emulator frames, e.g. 10M (default: the paper's 200M)")
     p.add_argument("--seed", type=_seed, help="seed of every random number generator of the run (default 0)")
@@ -152,11 +154,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="where the page and its pictures go (default: RUN/report for one run, report/ for several)")
 
     p = sub.add_parser("settings", help="list every setting with its default and unit")
-    p.add_argument("--preset", default="nature", help="whose defaults to show: nature or report (default nature)")
+    p.add_argument("--agent", "--preset", dest="preset", metavar="AGENT", default="nature",
+                   help="whose settings to show (default nature; 'atari-dqn agents' lists them)")
+
+    sub.add_parser("agents", help="list the agents (presets): each one's paper and what differs from nature")
 
     p = sub.add_parser("bench", help="measure speed and memory on this machine")
     p.add_argument("--game", default="DemonAttack", help="the game whose env is timed (default DemonAttack)")
     p.add_argument("--envs", type=_positive_count, help="K environments (default: the nature preset's, 4)")
+    p.add_argument("--agent", "--preset", dest="preset", metavar="AGENT", default="nature",
+                   help="the agent whose update, sampler and replay memory are measured (default nature)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help=DEVICE_HELP)
     p.add_argument("--seconds", type=_positive_seconds, default=10.0,
                    help="seconds spent on each measurement (default 10)")
@@ -189,7 +196,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 def _resume(args: argparse.Namespace) -> int:
     from atari_dqn import api
 
-    given = [flag for flag, value in (("--game", args.game), ("--preset", args.preset), ("--seed", args.seed),
+    given = [flag for flag, value in (("--game", args.game), ("--agent", args.preset), ("--seed", args.seed),
                                       ("--envs", args.envs), ("--run-dir", args.run_dir), ("--set", args.overrides),
                                       ("--force", args.force or None)) if value not in (None, [])]
     if given:
@@ -335,9 +342,21 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def cmd_settings(args: argparse.Namespace) -> int:
-    from atari_dqn.config import settings_listing
+    from atari_dqn.config import PRESETS, settings_listing
 
+    if args.preset not in PRESETS:
+        raise UserError(f"unknown agent {args.preset!r}; choose one of {', '.join(PRESETS)}")
     print(settings_listing(args.preset), end="")
+    return 0
+
+
+def cmd_agents(args: argparse.Namespace) -> int:
+    from atari_dqn.config import AGENT_SUMMARIES
+
+    width = max(map(len, AGENT_SUMMARIES))
+    for name, summary in AGENT_SUMMARIES.items():
+        print(f"{name:<{width}}  {summary}")
+    print("train one with: atari-dqn train --agent NAME --game GAME; its settings: atari-dqn settings --agent NAME")
     return 0
 
 
@@ -346,7 +365,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from atari_dqn.games import normalize_game
 
     report = run_bench(normalize_game(args.game), device=_device(args.device), num_envs=args.envs,
-                       seconds=args.seconds)
+                       seconds=args.seconds, preset=args.preset)
     print(json.dumps(report, indent=2) if args.json else format_report(report))
     return 0
 
@@ -366,7 +385,7 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = {"train": cmd_train, "eval": cmd_eval, "plot": cmd_plot, "inspect": cmd_inspect, "report": cmd_report, "games": cmd_games, "settings": cmd_settings,
+COMMANDS = {"train": cmd_train, "eval": cmd_eval, "plot": cmd_plot, "inspect": cmd_inspect, "report": cmd_report, "games": cmd_games, "settings": cmd_settings, "agents": cmd_agents,
             "bench": cmd_bench, "export": cmd_export}
 
 

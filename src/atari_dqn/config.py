@@ -35,7 +35,8 @@ class Config:
     # What to play, and under which rules.
     game: str = _f("demon_attack", "ALE ROM id (any spelling is normalized by games.normalize_game)")
     protocol: str = _f("nature", "training/evaluation protocol (see envs.PROTOCOLS)", choices=("nature", "sticky"))
-    preset: str = _f("nature", "the preset these settings started from", choices=("nature", "report"))
+    preset: str = _f("nature", "the agent (preset) these settings started from: --agent picks it",
+                     choices=("nature", "report", "double", "dueling", "prioritized", "noisy", "mdqn"))
     seed: int = _f(0, "seed of every random number generator of the run", min=0, max=2**31 - 1)
     num_envs: int = _f(4, "K, environments stepped together (one replay stream each)", min=1, max=256)
     total_frames: int = _f(200_000_000, "training length in emulator frames (Nature: 50M agent steps = 200M frames)",
@@ -58,11 +59,38 @@ class Config:
     gamma: float = _f(0.99, "discount factor", min=0.0, max=1.0)
     update_period_steps: int = _f(4, "one gradient update per this many agent steps, summed over all K envs", min=1)
     target_update_period_steps: int = _f(10_000, "target network copied every this many agent steps", min=1)
-    learning_rate: float = _f(0.00025, "RMSProp learning rate", min=0.0, max=1.0)
+    optimizer: str = _f("rmsprop", "rmsprop (DeepMind's centered form, or plain: rmsprop_centered) or adam",
+                        choices=("rmsprop", "adam"))
+    learning_rate: float = _f(0.00025, "learning rate of the optimizer", min=0.0, max=1.0)
     rmsprop_gradient_momentum: float = _f(0.95, "RMSProp decay of the mean gradient (centered RMSProp)", min=0.0, max=1.0)
     rmsprop_squared_gradient_momentum: float = _f(0.95, "RMSProp decay of the mean squared gradient", min=0.0, max=1.0)
     rmsprop_min_squared_gradient: float = _f(0.01, "added to the variance estimate under the square root", min=0.0, max=1.0)
     rmsprop_centered: bool = _f(True, "subtract the squared mean gradient (DeepMind's RMSProp) or not (plain RMSProp)")
+    adam_epsilon: float = _f(0.01 / 32, "Adam's epsilon (added to the root of the squared-gradient average)",
+                             min=0.0, max=1.0)
+    max_grad_norm: float = _f(0.0, "clip the gradient to this global L2 norm before each step (0: no clipping)", min=0.0)
+
+    # DQN's successors: each one switch (docs/deviations.md says where each departs from its paper).
+    double: bool = _f(False, "Double DQN: the online network picks the bootstrap action, the target network values it")
+    dueling: bool = _f(False, "dueling head: Q = V + (A - mean A), two streams of 512 units")
+    n_step: int = _f(1, "transitions summed into one return before bootstrapping (cut at terminals)", min=1, max=100)
+    noisy: bool = _f(False, "noisy linear layers in the head (factorized Gaussian); explore by their noise")
+    noisy_sigma0: float = _f(0.5, "initial noise scale of the noisy layers (sigma = sigma0 / sqrt(fan_in))",
+                             min=0.0, max=10.0)
+    noisy_eval: str = _f("noise", "noisy layers at evaluation: with fresh noise each step, or the mean weights",
+                         choices=("noise", "mean"))
+    replay: str = _f("uniform", "how minibatches are drawn from the replay memory", choices=("uniform", "prioritized"))
+    priority_alpha: float = _f(0.6, "prioritized replay: P(i) proportional to priority^alpha", min=0.0, max=1.0)
+    priority_beta_start: float = _f(0.4, "prioritized replay: importance-weight exponent when learning starts",
+                                    min=0.0, max=1.0)
+    priority_beta_anneal_steps: int = _f(
+        0, "agent steps, from the replay start, over which beta rises linearly to 1 (0: until the end of training)",
+        min=0)
+    priority_epsilon: float = _f(1e-6, "prioritized replay: priority = |TD error| + this", min=0.0, max=1.0)
+    munchausen: bool = _f(False, "Munchausen DQN: soft target plus the scaled log-policy bonus")
+    munchausen_tau: float = _f(0.03, "Munchausen: softmax temperature (entropy scale)", min=1e-6, max=100.0)
+    munchausen_alpha: float = _f(0.9, "Munchausen: weight of the log-policy bonus", min=0.0, max=1.0)
+    munchausen_clip: float = _f(-1.0, "Munchausen: lower clip of tau * log pi (the upper one is 0)", max=0.0)
 
     # Exploration.
     epsilon_schedule: str = _f("linear", "shape of the epsilon decay", choices=("linear", "exponential"))
@@ -97,10 +125,26 @@ class Config:
                             f"replay_capacity_steps ({self.replay_capacity_steps})")
         if self.batch_size > self.replay_start_steps:
             raise UserError(f"batch_size ({self.batch_size}) must not exceed replay_start_steps ({self.replay_start_steps})")
-        need = min_slots_per_stream(self.history_frames, n_step=1)
+        if self.munchausen and self.double:
+            raise UserError("munchausen and double do not combine: Munchausen's target is a softmax over the "
+                            "target network's values, with no argmax for the online network to pick")
+        if self.munchausen and self.n_step > 1:
+            raise UserError("munchausen with n_step > 1 is not defined by its paper (Vieillard et al. 2020 use "
+                            "one-step targets); choose one")
+        need = min_slots_per_stream(self.history_frames, self.n_step)
         if self.replay_capacity_steps // self.num_envs < need:
             raise UserError(f"replay_capacity_steps ({self.replay_capacity_steps:,}) is too small for "
                             f"{self.num_envs} env streams: each needs at least {need} slots")
+
+    def warnings(self) -> list[str]:
+        """Combinations that run but are probably not what was meant, one line each."""
+        found = []
+        if self.noisy and max(self.epsilon_start, self.epsilon_end) > 0:
+            found.append(f"noisy layers explore by their noise, yet epsilon stays at {self.epsilon_end} or more "
+                         f"after learning starts (--set epsilon_start=0 epsilon_end=0 leaves it to the noise)")
+        if self.replay == "prioritized" and self.priority_alpha == 0:
+            found.append("prioritized replay with priority_alpha=0 draws uniformly, at the sum tree's cost")
+        return found
 
     @property
     def target_update_period_updates(self) -> int:
@@ -121,7 +165,10 @@ REPORT_CITATION = (f"L. Tonelli, F. Scaffidi Muta, V. Todorova and F. Kulka, \"{
                    f"of the Hephaestus Applied Artificial Intelligence Association (undated; its newest reference "
                    f"is from 2022)")
 
-# The DemonAttack report's deviations from the Nature table (see docs/deviations.md).
+# Each agent's settings, as changes to the Nature table. The successors follow their papers'
+# Atari settings (../shared/reference/dqn-settings.md, "Extensions"); docs/deviations.md lists
+# every departure, and the report preset's choices.
+_TUNED_DOUBLE = {"target_update_period_steps": 30_000, "epsilon_end": 0.01, "eval_epsilon": 0.001}
 PRESETS: dict[str, dict[str, Any]] = {
     "nature": {},
     "report": {
@@ -133,6 +180,34 @@ PRESETS: dict[str, dict[str, Any]] = {
         "eval_episodes": 10,
         "eval_epsilon": 0.01,
     },
+    # van Hasselt et al. 2016, the tuned Double DQN of its section 6.
+    "double": {"double": True, **_TUNED_DOUBLE},
+    # Wang et al. 2016, "Duel Clip": on tuned Double DQN, a lower learning rate, gradients clipped to 10.
+    "dueling": {"dueling": True, "double": True, **_TUNED_DOUBLE, "learning_rate": 0.0000625, "max_grad_norm": 10.0},
+    # Schaul et al. 2016, proportional variant: on tuned Double DQN, the learning rate divided by 4.
+    "prioritized": {"replay": "prioritized", "double": True, **_TUNED_DOUBLE, "learning_rate": 0.00025 / 4,
+                    "priority_alpha": 0.6, "priority_beta_start": 0.4},
+    # Fortunato et al. 2018, NoisyNet-DQN: Nature DQN with noisy layers in place of epsilon-greedy.
+    "noisy": {"noisy": True, "noisy_sigma0": 0.5, "epsilon_start": 0.0, "epsilon_end": 0.0, "eval_epsilon": 0.0},
+    # Vieillard et al. 2020, M-DQN on Dopamine's DQN (Adam, 20K-step start, 8K-step target period).
+    "mdqn": {"munchausen": True, "munchausen_tau": 0.03, "munchausen_alpha": 0.9, "munchausen_clip": -1.0,
+             "optimizer": "adam", "learning_rate": 0.00005, "adam_epsilon": 0.01 / 32,
+             "replay_start_steps": 20_000, "target_update_period_steps": 8_000, "epsilon_end": 0.01,
+             "epsilon_decay_after_replay_start_steps": 250_000, "eval_epsilon": 0.001},
+}
+
+# One line per agent for `atari-dqn agents`: its paper and what differs from `nature`.
+AGENT_SUMMARIES: dict[str, str] = {
+    "nature": "Mnih et al. 2015, Nature DQN as published (the defaults)",
+    "report": "the DemonAttack student report: batch 64, plain RMSProp, exponential epsilon decay",
+    "double": "van Hasselt et al. 2016, tuned Double DQN: online argmax for the target, 30K-step target "
+              "period, epsilon 0.01 (eval 0.001)",
+    "dueling": "Wang et al. 2016, dueling head on tuned Double DQN, lr 6.25e-5, gradient norm clipped to 10",
+    "prioritized": "Schaul et al. 2016, proportional prioritized replay (alpha 0.6, beta 0.4 to 1) on tuned "
+                   "Double DQN, lr 6.25e-5",
+    "noisy": "Fortunato et al. 2018, NoisyNet-DQN: noisy head layers (sigma0 0.5) instead of epsilon-greedy",
+    "mdqn": "Vieillard et al. 2020, Munchausen DQN (tau 0.03, alpha 0.9, clip -1) with Adam lr 5e-5 on "
+            "Dopamine's DQN settings",
 }
 
 FIELDS: dict[str, dataclasses.Field] = {f.name: f for f in dataclasses.fields(Config)}
@@ -303,14 +378,18 @@ def _allowed(meta: Any) -> str:
 
 
 def settings_table() -> str:
-    """Every setting as a markdown table (docs/settings.md holds it; a test keeps the two equal)."""
-    report = PRESETS["report"]
-    lines = ["| setting | nature | report | meaning |", "| --- | --- | --- | --- |"]
+    """Every setting as a markdown table, then what each agent changes (docs/settings.md holds both;
+    a test keeps them equal to this)."""
+    lines = ["| setting | nature | meaning |", "| --- | --- | --- |"]
     for f in dataclasses.fields(Config):
         meta = f.metadata
-        allowed = _allowed(meta)
-        other = f"`{_format(report[f.name])}`" if f.name in report else ""
-        lines.append(f"| `{f.name}` | `{_format(f.default)}` | {other} | {meta['help']}{allowed} |")
+        lines.append(f"| `{f.name}` | `{_format(f.default)}` | {meta['help']}{_allowed(meta)} |")
+    lines += ["", "## What each agent changes", "",
+              "`atari-dqn train --agent NAME` starts from these; `--set` overrides any of them.", "",
+              "| agent | settings that differ from nature | what it is |", "| --- | --- | --- |"]
+    for name, changes in PRESETS.items():
+        listed = ", ".join(f"`{key}={_format(value)}`" for key, value in changes.items()) or "(none)"
+        lines.append(f"| `{name}` | {listed} | {AGENT_SUMMARIES[name]} |")
     return "\n".join(lines) + "\n"
 
 

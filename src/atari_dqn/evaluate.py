@@ -45,7 +45,10 @@ class EvalResult:
 
 def evaluate(network: QNetwork, config: Config, *, episodes: int, epsilon: float, seed: int,
              protocol: str | None = None, device: torch.device = torch.device("cpu")) -> EvalResult:
-    """Play `episodes` episodes epsilon-greedily with `network`; scores are raw game scores."""
+    """Play `episodes` episodes epsilon-greedily with `network`; scores are raw game scores.
+
+    A noisy network plays in eval mode: with fresh noise at every step, or with its mean weights
+    (the config's `noisy_eval`, which `build_network` gave the network)."""
     proto = PROTOCOLS[protocol or config.protocol]
     num_envs = min(episodes, MAX_EVAL_ENVS)
     quotas = np.full(num_envs, episodes // num_envs) + (np.arange(num_envs) < episodes % num_envs)
@@ -55,6 +58,7 @@ def evaluate(network: QNetwork, config: Config, *, episodes: int, epsilon: float
         raise UserError(f"the network has {network.num_actions} actions, {config.game} has {env.num_actions}: "
                         f"these weights are not for this game")
     rng = np.random.default_rng([seed, 2])
+    generator = torch.Generator(device=device).manual_seed(seed)  # a noisy network's noise
     scores: list[float] = []
     lengths: list[int] = []
     done_count = np.zeros(num_envs, dtype=np.int64)
@@ -65,7 +69,7 @@ def evaluate(network: QNetwork, config: Config, *, episodes: int, epsilon: float
     try:
         obs, _ = env.reset(episode_seeds(seed, np.arange(num_envs), done_count, "eval"))
         while (done_count < quotas).any():
-            actions = epsilon_greedy(network, obs, epsilon, rng, device)
+            actions = epsilon_greedy(network, obs, epsilon, rng, device, generator)
             obs, reward, terminated, truncated, _ = env.step(actions)
             score += reward
             length += 1

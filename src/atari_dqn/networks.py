@@ -1,22 +1,37 @@
-"""The Nature CNN torso and the value heads.
+"""The Nature CNN torso, the value heads, and `build_network`, the one place a network is built.
 
-A Q-network is a torso (pixels to features) followed by a head (features to action values).
+A Q-network is a torso (the three convolutions: pixels to 3,136 features) followed by a head
+(the 512-unit hidden layer and the output). The head is what the successors change:
+
+- `plain`: fc 512, ReLU, linear to one value per action (Mnih et al. 2015);
+- `dueling`: a value stream and an advantage stream of 512 units each, combined as
+  Q = V + (A - mean_a A) (Wang et al. 2016), with the gradient entering the torso scaled by
+  1/sqrt(2) as the paper did;
+- either with `noisy` linear layers: factorized Gaussian noise on every weight and bias
+  (Fortunato et al. 2018), redrawn by `reset_noise` from a generator the caller owns.
+
 PyTorch's default layer initialisation, uniform in +-1/sqrt(fan_in) for weights and biases, is
 the same as the Torch7 default that DeepMind's released DQN code used.
 
-On CPUs with native bfloat16 (AMX, or AVX-512 BF16) the torso can run in bfloat16 autocast with
-channels-last tensors, about 1.4x more updates per second on this project's machines; the head
-and everything after it (targets, loss) stay in float32.
+On CPUs with native bfloat16 (AMX, or AVX-512 BF16) the torso and the head's hidden layer can
+run in bfloat16 autocast with channels-last tensors, about 1.4x more updates per second on this
+project's machines; the head's output layer and everything after it (targets, loss) stay float32.
 """
 
 from __future__ import annotations
 
+import math
+from typing import Any, Mapping
+
 import torch
+import torch.nn.functional as F
 from torch import nn
+
+HIDDEN_UNITS = 512
 
 
 class NatureTorso(nn.Module):
-    """conv 32x8x8 s4, conv 64x4x4 s2, conv 64x3x3 s1, fc 512, ReLU after each (Mnih et al. 2015)."""
+    """conv 32x8x8 s4, conv 64x4x4 s2, conv 64x3x3 s1, ReLU after each (Mnih et al. 2015)."""
 
     def __init__(self, history_frames: int = 4, frame_shape: tuple[int, int] = (84, 84)) -> None:
         super().__init__()
@@ -27,49 +42,168 @@ class NatureTorso(nn.Module):
             nn.Flatten(),
         )
         with torch.no_grad():
-            flat = self.convs(torch.zeros(1, history_frames, *frame_shape)).shape[1]
-        self.fc = nn.Sequential(nn.Linear(flat, 512), nn.ReLU())
-        self.out_features = 512
+            self.out_features = self.convs(torch.zeros(1, history_frames, *frame_shape)).shape[1]
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
-        """uint8 frames (B, history, 84, 84) in [0, 255] to features (B, 512)."""
-        return self.fc(self.convs(frames.float() / 255.0))
+        """uint8 frames (B, history, 84, 84) in [0, 255] to features (B, 3136)."""
+        return self.convs(frames.float() / 255.0)
 
 
-class QHead(nn.Module):
-    """A linear layer to one action value per action."""
+class NoisyLinear(nn.Module):
+    """y = (mu_w + sigma_w * eps_w) x + mu_b + sigma_b * eps_b, with factorized Gaussian noise
+    eps_w = f(e_out) f(e_in)^T, eps_b = f(e_out), f(x) = sgn(x) sqrt|x| (Fortunato et al. 2018, 3.2).
 
-    def __init__(self, in_features: int, num_actions: int) -> None:
+    mu starts uniform in +-1/sqrt(fan_in), sigma at sigma0/sqrt(fan_in). The noise is held in
+    buffers that are not saved (a model file holds mu and sigma only); with `noise` off the layer
+    is the plain linear layer of its mean weights.
+    """
+
+    def __init__(self, in_features: int, out_features: int, sigma0: float = 0.5) -> None:
         super().__init__()
-        self.linear = nn.Linear(in_features, num_actions)
+        self.in_features, self.out_features = in_features, out_features
+        bound = 1.0 / math.sqrt(in_features)
+        self.weight_mu = nn.Parameter(torch.empty(out_features, in_features).uniform_(-bound, bound))
+        self.weight_sigma = nn.Parameter(torch.full((out_features, in_features), sigma0 * bound))
+        self.bias_mu = nn.Parameter(torch.empty(out_features).uniform_(-bound, bound))
+        self.bias_sigma = nn.Parameter(torch.full((out_features,), sigma0 * bound))
+        self.register_buffer("noise_in", torch.zeros(in_features), persistent=False)
+        self.register_buffer("noise_out", torch.zeros(out_features), persistent=False)
+        self.noise = True
 
-    def forward(self, features: torch.Tensor) -> torch.Tensor:
-        return self.linear(features)
+    @staticmethod
+    def _scaled(noise: torch.Tensor) -> torch.Tensor:
+        return noise.sign() * noise.abs().sqrt()
+
+    @torch.no_grad()
+    def reset_noise(self, generator: torch.Generator | None = None) -> None:
+        """Draw fresh noise: p + q standard normals (factorized), from `generator`."""
+        self.noise_in.copy_(self._scaled(torch.randn(self.in_features, generator=generator,
+                                                     device=self.noise_in.device)))
+        self.noise_out.copy_(self._scaled(torch.randn(self.out_features, generator=generator,
+                                                      device=self.noise_out.device)))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.noise:
+            return F.linear(x, self.weight_mu, self.bias_mu)
+        weight = self.weight_mu + self.weight_sigma * torch.outer(self.noise_out, self.noise_in)
+        return F.linear(x, weight, self.bias_mu + self.bias_sigma * self.noise_out)
+
+
+def _linear(in_features: int, out_features: int, noisy_sigma0: float | None) -> nn.Module:
+    return nn.Linear(in_features, out_features) if noisy_sigma0 is None else \
+        NoisyLinear(in_features, out_features, noisy_sigma0)
+
+
+class PlainHead(nn.Module):
+    """fc 512 + ReLU (`hidden`), then a linear layer to one value per action (`values`)."""
+
+    def __init__(self, in_features: int, num_actions: int, noisy_sigma0: float | None = None) -> None:
+        super().__init__()
+        self.hidden_layer = nn.Sequential(_linear(in_features, HIDDEN_UNITS, noisy_sigma0), nn.ReLU())
+        self.out = _linear(HIDDEN_UNITS, num_actions, noisy_sigma0)
+        self.hidden_features = HIDDEN_UNITS
+
+    def hidden(self, features: torch.Tensor) -> torch.Tensor:
+        return self.hidden_layer(features)
+
+    def values(self, hidden: torch.Tensor) -> torch.Tensor:
+        return self.out(hidden)
+
+
+class DuelingHead(nn.Module):
+    """Two streams of fc 512 + ReLU; Q = V + (A - mean_a A) (Wang et al. 2016, eq. 9).
+
+    The hidden output is both streams side by side (B, 1024): value stream first. The gradient
+    that flows back into the torso is scaled by 1/sqrt(2), as in the paper (section 4.2).
+    """
+
+    def __init__(self, in_features: int, num_actions: int, noisy_sigma0: float | None = None) -> None:
+        super().__init__()
+        self.value_hidden = nn.Sequential(_linear(in_features, HIDDEN_UNITS, noisy_sigma0), nn.ReLU())
+        self.advantage_hidden = nn.Sequential(_linear(in_features, HIDDEN_UNITS, noisy_sigma0), nn.ReLU())
+        self.value_out = _linear(HIDDEN_UNITS, 1, noisy_sigma0)
+        self.advantage_out = _linear(HIDDEN_UNITS, num_actions, noisy_sigma0)
+        self.hidden_features = 2 * HIDDEN_UNITS
+
+    def hidden(self, features: torch.Tensor) -> torch.Tensor:
+        if features.requires_grad:
+            features.register_hook(lambda grad: grad / math.sqrt(2.0))
+        return torch.cat([self.value_hidden(features), self.advantage_hidden(features)], dim=1)
+
+    def values(self, hidden: torch.Tensor) -> torch.Tensor:
+        value = self.value_out(hidden[:, :HIDDEN_UNITS])
+        advantage = self.advantage_out(hidden[:, HIDDEN_UNITS:])
+        return value + advantage - advantage.mean(dim=1, keepdim=True)
+
+
+HEADS = {"plain": PlainHead, "dueling": DuelingHead}
+
+# Keys of networks saved before the head owned the 512-unit layer (atari-dqn 0.1 and 0.2).
+_LEGACY_KEYS = {"torso.fc.0.weight": "head.hidden_layer.0.weight", "torso.fc.0.bias": "head.hidden_layer.0.bias",
+                "head.linear.weight": "head.out.weight", "head.linear.bias": "head.out.bias"}
 
 
 class QNetwork(nn.Module):
     """Torso and head: uint8 observations (B, history, 84, 84) to action values (B, A)."""
 
     def __init__(self, num_actions: int, history_frames: int = 4,
-                 frame_shape: tuple[int, int] = (84, 84), *, bf16: bool = False) -> None:
+                 frame_shape: tuple[int, int] = (84, 84), *, bf16: bool = False, dueling: bool = False,
+                 noisy_sigma0: float | None = None) -> None:
         super().__init__()
         self.num_actions = num_actions
         self.bf16 = bf16
         self.torso = NatureTorso(history_frames, frame_shape)
-        self.head = QHead(self.torso.out_features, num_actions)
+        self.head = HEADS["dueling" if dueling else "plain"](self.torso.out_features, num_actions, noisy_sigma0)
+        self.noisy_layers = [m for m in self.modules() if isinstance(m, NoisyLinear)]
+        self.eval_noise = True  # noisy layers keep their noise in eval mode (build_network: config.noisy_eval)
         if bf16:
             self.torso.to(memory_format=torch.channels_last)
 
+    @property
+    def noisy(self) -> bool:
+        return bool(self.noisy_layers)
+
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
-        return self.head(self.features(frames))
+        return self.head.values(self.features(frames))
 
     def features(self, frames: torch.Tensor) -> torch.Tensor:
-        """The torso's output, the last hidden layer (B, 512) in float32: what the head reads."""
+        """The last hidden layer (B, 512; dueling: B, 1024) in float32: what the output layer reads."""
         if not self.bf16:
-            return self.torso(frames)
+            return self.head.hidden(self.torso(frames))
         with torch.autocast(frames.device.type, dtype=torch.bfloat16):
-            features = self.torso(frames.contiguous(memory_format=torch.channels_last))
-        return features.float()
+            hidden = self.head.hidden(self.torso(frames.contiguous(memory_format=torch.channels_last)))
+        return hidden.float()
+
+    def reset_noise(self, generator: torch.Generator | None = None) -> None:
+        """Fresh noise in every noisy layer (nothing for a network without them)."""
+        for layer in self.noisy_layers:
+            layer.reset_noise(generator)
+
+    @property
+    def noise_on(self) -> bool:
+        """Whether the noisy layers use their noise now (always in training; in eval, per `eval_noise`)."""
+        return self.noisy and (self.training or self.eval_noise)
+
+    def train(self, mode: bool = True) -> "QNetwork":
+        super().train(mode)
+        for layer in self.noisy_layers:
+            layer.noise = mode or self.eval_noise
+        return self
+
+    def load_state_dict(self, state_dict: Mapping[str, Any], strict: bool = True, assign: bool = False) -> Any:
+        """Also reads the key names of networks saved before the head held the 512-unit layer."""
+        if any(key in state_dict for key in _LEGACY_KEYS):
+            state_dict = {_LEGACY_KEYS.get(key, key): value for key, value in state_dict.items()}
+        return super().load_state_dict(state_dict, strict=strict, assign=assign)
+
+
+def build_network(config: Any, num_actions: int, device: torch.device | str = "cpu") -> QNetwork:
+    """The network a run of `config` trains, plays and exports: the only place one is built."""
+    device = torch.device(device)
+    network = QNetwork(num_actions, config.history_frames, bf16=use_bf16(config.precision, device),
+                       dueling=config.dueling, noisy_sigma0=config.noisy_sigma0 if config.noisy else None)
+    network.eval_noise = config.noisy_eval == "noise"
+    return network.to(device)
 
 
 BF16_CPU_FLAGS = frozenset({"amx_bf16", "avx512_bf16"})

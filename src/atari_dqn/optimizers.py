@@ -58,3 +58,36 @@ class DeepMindRMSprop(torch.optim.Optimizer):
             torch._foreach_sqrt_(denom)
             torch._foreach_addcdiv_(params, grads, denom, value=-group["lr"])
         return None
+
+
+# What each optimizer keeps per parameter once it has updated it: tensors shaped like the
+# parameter, except Adam's step count (a scalar tensor).
+_STATE_KEYS = {DeepMindRMSprop: DeepMindRMSprop.STATE_KEYS,
+               torch.optim.Adam: frozenset({"step", "exp_avg", "exp_avg_sq"})}
+_SCALAR_STATE = frozenset({"step"})
+
+
+def make_optimizer(params: Iterable[torch.nn.Parameter], config) -> torch.optim.Optimizer:
+    """The optimizer a run's config names: DeepMind's centered RMSProp (or plain RMSProp with
+    `rmsprop_centered=False`), or Adam with its epsilon (the distributional agents' and M-DQN's)."""
+    if config.optimizer == "adam":
+        return torch.optim.Adam(params, lr=config.learning_rate, eps=config.adam_epsilon)
+    return DeepMindRMSprop(params, lr=config.learning_rate, gradient_momentum=config.rmsprop_gradient_momentum,
+                           squared_gradient_momentum=config.rmsprop_squared_gradient_momentum,
+                           min_squared_gradient=config.rmsprop_min_squared_gradient,
+                           centered=config.rmsprop_centered)
+
+
+def check_state(optimizer: torch.optim.Optimizer) -> None:
+    """Raise ValueError when a loaded state does not fit the optimizer's parameters: torch checks
+    neither its keys nor its shapes, so a wrong one would fail (or change the update) only later."""
+    expected = _STATE_KEYS[type(optimizer)]
+    for group in optimizer.param_groups:
+        for p in group["params"]:
+            state = optimizer.state[p]
+            if state and set(state) != expected:
+                raise ValueError(f"optimizer state holds {sorted(state)}, expected {sorted(expected)}")
+            for name, value in state.items():
+                shape = () if name in _SCALAR_STATE else p.shape
+                if not isinstance(value, torch.Tensor) or value.shape != shape:
+                    raise ValueError(f"optimizer state {name} does not fit its parameter")

@@ -12,6 +12,9 @@ environment gave, and a stack never reaches back into another episode. The older
 A start slot can be sampled when its transition exists (`valid`), its whole stack is still in the
 memory, and the n-step window after it is complete: it either runs n transitions, meets a
 terminal (discount 0), or meets the final state of a truncated episode (bootstraps from it).
+No transition is dropped at an episode's end: the last ones get shorter windows.
+
+Which slots a minibatch holds is the sampler's choice (`samplers.py`: uniform or prioritized).
 """
 
 from __future__ import annotations
@@ -22,6 +25,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from atari_dqn.samplers import UniformSampler
 
 _SLOT_ARRAYS = ("actions", "rewards", "terminal", "valid", "final")
 
@@ -35,8 +40,9 @@ class Batch:
     returns: np.ndarray  # (B,) float32: sum_{k<n} gamma^k r_{t+k}, cut at a terminal
     discounts: np.ndarray  # (B,) float32: gamma^n, gamma^k at a truncation, 0 after a terminal
     next_states: np.ndarray  # (B, history, H, W) uint8
-    streams: np.ndarray  # (B,) int64, where each sample lies (for priorities later)
+    streams: np.ndarray  # (B,) int64, where each sample lies (for its new priority)
     slots: np.ndarray  # (B,) int64
+    weights: np.ndarray | None = None  # (B,) float32 importance weights; None: all 1 (uniform sampling)
 
 
 def min_slots_per_stream(history: int, n_step: int = 1) -> int:
@@ -44,18 +50,22 @@ def min_slots_per_stream(history: int, n_step: int = 1) -> int:
     return history + n_step + 1
 
 
-def memory_bytes(capacity_steps: int, num_streams: int, frame_shape: tuple[int, int] = (84, 84)) -> int:
+def memory_bytes(capacity_steps: int, num_streams: int, frame_shape: tuple[int, int] = (84, 84), *,
+                 prioritized: bool = False) -> int:
     """What a `ReplayMemory(capacity_steps, num_streams, frame_shape)` holds in RAM once filled:
-    per slot one frame, the action (1 byte), the reward (4) and three flags (1 each)."""
+    per slot one frame, the action (1 byte), the reward (4) and three flags (1 each); with
+    prioritized sampling, its sum tree (two float64 nodes per leaf, leaves rounded up to a power of 2)."""
     slots = capacity_steps // num_streams * num_streams
-    return slots * (int(np.prod(frame_shape)) + 1 + 4 + 3) + num_streams * 8
+    tree = 2 * (1 << max(0, (slots - 1).bit_length())) * 8 if prioritized else 0
+    return slots * (int(np.prod(frame_shape)) + 1 + 4 + 3) + num_streams * 8 + tree
 
 
 class ReplayMemory:
     """Frame-once circular replay memory over K environment streams."""
 
     def __init__(self, capacity_steps: int, num_streams: int, frame_shape: tuple[int, int] = (84, 84),
-                 history: int = 4, gamma: float = 0.99, n_step: int = 1, seed: int = 0) -> None:
+                 history: int = 4, gamma: float = 0.99, n_step: int = 1, seed: int = 0,
+                 sampler: UniformSampler | None = None) -> None:
         self.slots_per_stream = capacity_steps // num_streams
         if self.slots_per_stream < min_slots_per_stream(history, n_step):
             raise ValueError("replay capacity too small for the number of streams")
@@ -72,11 +82,12 @@ class ReplayMemory:
         self.final = np.zeros(shape, dtype=bool)  # this slot holds the last state of an episode
         self.written = np.zeros(num_streams, dtype=np.int64)  # frames ever written per stream
         self.rng = np.random.default_rng(seed)
-        self._all = np.arange(num_streams)
+        self.sampler = sampler if sampler is not None else UniformSampler()
 
     # ----------------------------------------------------------------- writing
     def _write_frames(self, streams: np.ndarray, frames: np.ndarray) -> None:
         slots = self.written[streams] % self.slots_per_stream
+        self.sampler.on_frames(streams * self.slots_per_stream + slots)
         self.frames[streams, slots] = frames
         self.valid[streams, slots] = False
         self.final[streams, slots] = False
@@ -100,6 +111,7 @@ class ReplayMemory:
         self.rewards[streams, slots] = rewards
         self.terminal[streams, slots] = terminals
         self.valid[streams, slots] = True
+        self.sampler.on_transitions(streams * self.slots_per_stream + slots)
         self._write_frames(streams, next_frames)
         last = (self.written[streams] - 1) % self.slots_per_stream
         self.final[streams, last] = episode_ends
@@ -110,26 +122,15 @@ class ReplayMemory:
         return int(self.valid.sum())
 
     def nbytes(self) -> int:
-        return sum(a.nbytes for a in (self.frames, self.actions, self.rewards, self.terminal, self.valid,
-                                      self.final, self.written))
+        tree = self.sampler.tree.nodes.nbytes if self.sampler.prioritized else 0
+        return tree + sum(a.nbytes for a in (self.frames, self.actions, self.rewards, self.terminal, self.valid,
+                                             self.final, self.written))
 
     def _stacks(self, streams: np.ndarray, positions: np.ndarray) -> np.ndarray:
         """The `history`-frame stacks whose newest frame is at absolute `positions`."""
         offsets = np.arange(self.history - 1, -1, -1)
         slots = (positions[:, None] - offsets) % self.slots_per_stream
         return self.frames[streams[:, None], slots]
-
-    def _candidates(self, count: int) -> tuple[np.ndarray, np.ndarray]:
-        """Uniform draws over every slot currently held: (streams, absolute positions)."""
-        sizes = np.minimum(self.written, self.slots_per_stream)
-        total = int(sizes.sum())
-        if total == 0:
-            raise ValueError("the replay memory is empty")
-        flat = self.rng.integers(0, total, size=count)
-        ends = np.cumsum(sizes)
-        streams = np.searchsorted(ends, flat, side="right")
-        oldest = self.written[streams] - sizes[streams]
-        return streams, oldest + flat - (ends[streams] - sizes[streams])
 
     def _window(self, streams: np.ndarray, positions: np.ndarray
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -160,22 +161,27 @@ class ReplayMemory:
             running &= ~ended
         return ok, returns, discounts, positions + steps
 
-    def sample(self, batch_size: int, max_tries: int = 100) -> Batch:
-        """A uniform minibatch over the sampleable transitions."""
+    def sample(self, batch_size: int, beta: float = 1.0, max_tries: int = 100) -> Batch:
+        """A minibatch drawn by the sampler (uniform: over the sampleable transitions), with
+        importance weights at exponent `beta` for a prioritized one."""
         parts: list[tuple[np.ndarray, ...]] = []
         have = 0
         for _ in range(max_tries):
-            s, p = self._candidates(2 * (batch_size - have) + 8)
+            s, p, prob = self.sampler.draw(self, batch_size - have)
             ok, r, d, nxt = self._window(s, p)
-            parts.append((s[ok], p[ok], r[ok], d[ok], nxt[ok]))
+            prob = np.zeros(len(s)) if prob is None else prob
+            parts.append((s[ok], p[ok], r[ok], d[ok], nxt[ok], prob[ok]))
             have += int(ok.sum())
             if have >= batch_size:
                 break
         else:
             raise ValueError("the replay memory holds no sampleable transition")
-        streams, positions, returns, discounts, next_positions = (
+        streams, positions, returns, discounts, next_positions, probabilities = (
             np.concatenate(cols)[:batch_size] for cols in zip(*parts))
         m = self.slots_per_stream
+        weights = None
+        if self.sampler.prioritized:
+            weights = self.sampler.weights(probabilities, batch_size, int(np.count_nonzero(self.valid)), beta)
         return Batch(
             states=self._stacks(streams, positions),
             actions=self.actions[streams, positions % m].astype(np.int64),
@@ -184,7 +190,12 @@ class ReplayMemory:
             next_states=self._stacks(streams, next_positions),
             streams=streams,
             slots=positions % m,
+            weights=weights,
         )
+
+    def update_priorities(self, batch: Batch, priorities: np.ndarray) -> None:
+        """Give the sampled transitions their new priorities (the sampler ignores them if uniform)."""
+        self.sampler.update(batch.streams * self.slots_per_stream + batch.slots, priorities)
 
     # ----------------------------------------------------------------- state
     def state_dict(self) -> dict[str, Any]:
@@ -193,6 +204,8 @@ class ReplayMemory:
             "frames": self.frames, "actions": self.actions, "rewards": self.rewards,
             "terminal": self.terminal, "valid": self.valid, "final": self.final,
             "written": self.written, "rng": self.rng.bit_generator.state,
+            **({"priorities": self.sampler.tree.leaves.copy(), "sampler": self.sampler.state_dict()}
+               if self.sampler.prioritized else {}),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -203,6 +216,9 @@ class ReplayMemory:
                 raise ValueError(f"replay {name}: shape {source.shape} does not match {target.shape}")
             target[...] = source
         self.rng.bit_generator.state = state["rng"]
+        if self.sampler.prioritized:
+            self.sampler.tree.set_all(np.asarray(state["priorities"], dtype=np.float64))
+            self.sampler.load_state_dict(state["sampler"])
 
     # ----------------------------------------------------------------- files
     def save(self, path: Path) -> None:
@@ -223,6 +239,8 @@ class ReplayMemory:
                 put(f"frames_{k}", self.frames[k, :filled])
             for name in _SLOT_ARRAYS:
                 put(name, getattr(self, name)[:, :filled])
+            if self.sampler.prioritized:  # the tree's leaves; the sums are rebuilt from them on load
+                put("priorities", self.sampler.tree.leaves.reshape(self.num_streams, -1)[:, :filled])
 
     def load(self, path: Path) -> None:
         """Fill this memory from a file written by `save`; a damaged or foreign file raises ValueError.
@@ -247,6 +265,14 @@ class ReplayMemory:
                 for name in _SLOT_ARRAYS:
                     target = getattr(self, name)
                     target[:, :filled] = _read_npy(zf, name, (self.num_streams, filled), target.dtype)
+                if self.sampler.prioritized:
+                    if "priorities.npy" not in zf.namelist():
+                        raise ValueError("the file holds no priorities, and this run samples by priority")
+                    leaves = np.zeros((self.num_streams, self.slots_per_stream))
+                    leaves[:, :filled] = _read_npy(zf, "priorities", (self.num_streams, filled), np.float64)
+                    if not np.isfinite(leaves).all() or leaves.min() < 0:
+                        raise ValueError("the file's priorities are not finite non-negative numbers")
+                    self.sampler.tree.set_all(leaves.reshape(-1))
                 self.written[:] = written
         except ValueError:
             raise

@@ -1,4 +1,4 @@
-"""Exploration schedules: epsilon as a function of the agent-step count.
+"""Schedules in agent steps: exploration's epsilon, and prioritized replay's beta.
 
 Nature DQN (and DeepMind's released code): a uniform random policy (epsilon 1) fills the replay
 memory for `replay_start_steps` agent steps; from there epsilon falls linearly from 1.0 to 0.1
@@ -49,3 +49,12 @@ def training_epsilon(config: Config, steps: int) -> float:
         return 1.0
     return epsilon_at(steps - config.replay_start_steps, config.epsilon_schedule, config.epsilon_start,
                       config.epsilon_end, config.epsilon_decay_after_replay_start_steps)
+
+
+def priority_beta(config: Config, steps: int) -> float:
+    """Prioritized replay's importance-weight exponent after `steps` agent steps (Schaul et al. 2016):
+    `priority_beta_start` when learning starts, rising linearly to 1 over `priority_beta_anneal_steps`
+    agent steps (0: over the rest of training, the paper's "end of learning")."""
+    span = config.priority_beta_anneal_steps or max(
+        1, -(-config.total_frames // config.action_repeat_frames) - config.replay_start_steps)
+    return linear_epsilon(steps - config.replay_start_steps, config.priority_beta_start, 1.0, span)

@@ -34,7 +34,8 @@ from atari_dqn.files import write_text
 from atari_dqn.metrics import MetricsWriter
 from atari_dqn.progress import Progress
 from atari_dqn.replay import Batch, ReplayMemory, memory_bytes
-from atari_dqn.schedules import training_epsilon
+from atari_dqn.samplers import make_sampler
+from atari_dqn.schedules import priority_beta, training_epsilon
 
 MODEL_NAME = "model.safetensors"
 
@@ -124,8 +125,7 @@ class Trainer:
                resume_state: dict[str, Any] | None, replay_file: Path | None, state_file: Path | None) -> None:
         self.num_envs = self.env.num_envs
         self.agent = Agent(self.env.num_actions, config, device)
-        self.replay = ReplayMemory(config.replay_capacity_steps, self.num_envs,
-                                   history=config.history_frames, gamma=config.gamma, seed=config.seed)
+        self.replay = make_replay(config, self.num_envs)
         self.counters = Counters(learn_start_steps=config.replay_start_steps)
         self.heldout: np.ndarray | None = None
         self.recent_scores: deque[float] = deque(maxlen=100)
@@ -210,6 +210,7 @@ class Trainer:
         total_steps = -(-c.total_frames // c.action_repeat_frames)
         stop_steps = total_steps if until_steps is None else min(until_steps, total_steps)
         all_envs = np.arange(self.num_envs)
+        prioritized = replay.sampler.prioritized
         obs, lives, score, length, action_log = self.obs, self.lives, self.score, self.length, self.action_log
         progress = None
         if self.show_progress:
@@ -250,7 +251,10 @@ class Trainer:
                         self.heldout = replay.sample(c.heldout_states).states
                     due = n.learn_start_updates + (n.steps - n.learn_start_steps) // c.update_period_steps
                     while n.updates < due:
-                        loss, mean_q = agent.learn(replay.sample(c.batch_size))
+                        batch = replay.sample(c.batch_size, beta=priority_beta(c, n.steps))
+                        loss, mean_q, priorities = agent.learn(batch)
+                        if prioritized:  # the one sync per update that prioritized replay needs
+                            replay.update_priorities(batch, priorities.cpu().numpy())
                         self.loss_sum += loss
                         self.q_sum += mean_q
                         n.updates += 1
@@ -334,14 +338,15 @@ class Trainer:
                       actions=rng.integers(0, agent.num_actions, c.batch_size),
                       returns=np.zeros(c.batch_size, np.float32), discounts=np.full(c.batch_size, c.gamma, np.float32),
                       next_states=rng.integers(0, 256, shape, dtype=np.uint8),
-                      streams=np.zeros(c.batch_size, np.int64), slots=np.zeros(c.batch_size, np.int64))
+                      streams=np.zeros(c.batch_size, np.int64), slots=np.zeros(c.batch_size, np.int64),
+                      weights=np.ones(c.batch_size, np.float32) if self.replay.sampler.prioritized else None)
         observations = rng.integers(0, 256, (k, *shape[1:]), dtype=np.uint8)
         for _ in range(3):  # warm-up: the first passes of each shape build their kernels
             agent.learn(batch)
             agent.act(observations, 0.0)
         start = time.perf_counter()
         for _ in range(updates):
-            loss, _ = agent.learn(batch)
+            loss = agent.learn(batch).loss
         loss.item()
         update_s = (time.perf_counter() - start) / updates
         start = time.perf_counter()
@@ -389,6 +394,7 @@ class Trainer:
             "counters": dict(self.counters.__dict__),
             "agent": self.agent.state_dict(),
             "replay_rng": self.replay.rng.bit_generator.state,
+            "sampler": self.replay.sampler.state_dict(),
             "torch_rng": torch.get_rng_state(),
             "python_rng": random.getstate(),
             "heldout": None if self.heldout is None else t(self.heldout.copy()),
@@ -410,6 +416,8 @@ class Trainer:
             self.counters = Counters(**state["counters"])
             self.agent.load_state_dict(state["agent"])
             self.replay.rng.bit_generator.state = state["replay_rng"]
+            if self.replay.sampler.prioritized:
+                self.replay.sampler.load_state_dict(state["sampler"])
             torch.set_rng_state(state["torch_rng"])
             random.setstate(_as_tuples(state["python_rng"]))
             self.heldout = None if state["heldout"] is None else state["heldout"].numpy()
@@ -487,6 +495,14 @@ class Trainer:
             "frames": self.frames, **self.counters.__dict__, "protocol": self.protocol.to_dict()}, indent=2) + "\n")
 
 
+def make_replay(config: Config, num_streams: int) -> ReplayMemory:
+    """The run's replay memory: frame-once storage, n-step returns, and the sampler the config names."""
+    slots = config.replay_capacity_steps // num_streams * num_streams
+    return ReplayMemory(config.replay_capacity_steps, num_streams, history=config.history_frames, gamma=config.gamma,
+                        n_step=config.n_step, seed=config.seed,
+                        sampler=make_sampler(config.replay, slots, config.priority_alpha, config.priority_epsilon))
+
+
 def available_memory_bytes() -> int | None:
     """The memory Linux says new allocations can get without swapping (MemAvailable); None elsewhere."""
     try:
@@ -505,7 +521,7 @@ HEADROOM_BYTES = 2**30  # the networks, the envs and Python itself, beside the r
 def check_memory(config: Config) -> None:
     """Refuse a replay memory this machine cannot hold: numpy reserves it lazily, so without this
     a run would start and be killed hours later, when the memory fills up."""
-    need = memory_bytes(config.replay_capacity_steps, config.num_envs)
+    need = memory_bytes(config.replay_capacity_steps, config.num_envs, prioritized=config.replay == "prioritized")
     available = available_memory_bytes()
     if available is None or need + HEADROOM_BYTES <= available:
         return

@@ -1,0 +1,224 @@
+"""DQN's successors as switches (atari_dqn.agent targets, networks, samplers, presets):
+hand-computed targets, the weighted loss, gradient clipping, noisy acting, and every preset
+learning Catch and surviving a stop and resume on a real ROM bit for bit."""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from atari_dqn.agent import Agent
+from atari_dqn.config import AGENT_SUMMARIES, PRESETS, make_config
+from atari_dqn.errors import UserError
+from atari_dqn.evaluate import evaluate
+from atari_dqn.replay import Batch
+from atari_dqn.toy import CatchVectorEnv
+from atari_dqn.train import Trainer
+
+CPU = torch.device("cpu")
+SUCCESSORS = ["double", "dueling", "prioritized", "noisy", "mdqn"]
+
+
+def agent_with_values(preset: str, online_bias, target_bias, **overrides) -> Agent:
+    """An agent whose networks output exactly the given biases whatever the state (zero output weights)."""
+    agent = Agent(len(online_bias), make_config(preset, {"precision": "fp32", **overrides}), CPU)
+    for net, bias in ((agent.online, online_bias), (agent.target, target_bias)):
+        with torch.no_grad():
+            net.head.out.weight.zero_()
+            net.head.out.bias.copy_(torch.tensor(bias))
+    return agent
+
+
+def frames(n: int, seed: int = 0) -> torch.Tensor:
+    return torch.as_tensor(np.random.default_rng(seed).integers(0, 256, (n, 4, 84, 84), dtype=np.uint8))
+
+
+def targets(agent: Agent, returns, discounts, actions) -> torch.Tensor:
+    n = len(returns)
+    with torch.no_grad():
+        return agent.targets(frames(n), torch.tensor(actions), torch.tensor(returns, dtype=torch.float32),
+                             torch.tensor(discounts, dtype=torch.float32), frames(n, 1))
+
+
+# --------------------------------------------------------------------------- the target rules
+def test_double_target_takes_the_online_argmax_and_the_target_networks_value():
+    online = [0.0, 5.0, 0.0, 0.0, 0.0, 0.0]  # the online network prefers action 1
+    target = [0.0, 2.0, -1.0, 0.5, 3.0, -2.0]  # the target network's max is 3 (action 4); its action 1 is 2
+    double = agent_with_values("double", online, target)
+    plain = agent_with_values("nature", online, target)
+    torch.testing.assert_close(targets(double, [1.0, 0.5], [0.99, 0.0], [0, 0]), torch.tensor([1.0 + 0.99 * 2.0, 0.5]))
+    torch.testing.assert_close(targets(plain, [1.0, 0.5], [0.99, 0.0], [0, 0]), torch.tensor([1.0 + 0.99 * 3.0, 0.5]))
+
+
+def test_munchausen_target_on_a_worked_example():
+    """Q_target = (1, 2, 0) everywhere, tau 0.5, alpha 0.9, clip -1, gamma^n 0.99:
+    q / tau = (2, 4, 0); log-sum-exp = log(e^2 + e^4 + 1); log pi = q / tau - that;
+    soft value = sum pi (q - tau log pi); bonus = alpha * clip(tau log pi(a), -1, 0)."""
+    q, tau, alpha, gamma = [1.0, 2.0, 0.0], 0.5, 0.9, 0.99
+    lse = math.log(math.exp(2) + math.exp(4) + math.exp(0))
+    log_pi = [v / tau - lse for v in q]  # -2.1429, -0.1429, -4.1429
+    pi = [math.exp(v) for v in log_pi]
+    soft = sum(p * (v - tau * lp) for p, v, lp in zip(pi, q, log_pi))  # 2.0714
+    bonus = [alpha * min(0.0, max(-1.0, tau * lp)) for lp in log_pi]  # -0.9 (clipped), -0.0643, -0.9
+    assert soft == pytest.approx(2.0714, abs=1e-4) and bonus[0] == pytest.approx(-0.9)
+    assert bonus[1] == pytest.approx(-0.0643, abs=1e-4)
+    agent = agent_with_values("mdqn", [0.0, 0.0, 0.0], q, munchausen_tau=tau)
+    got = targets(agent, [1.0, 0.0, -1.0], [gamma, gamma, 0.0], [0, 1, 1])
+    expected = [1.0 + bonus[0] + gamma * soft, 0.0 + bonus[1] + gamma * soft, -1.0 + bonus[1]]
+    torch.testing.assert_close(got, torch.tensor(expected, dtype=torch.float32), atol=1e-5, rtol=1e-5)
+
+
+def batch_of(n: int, weights=None) -> Batch:
+    rng = np.random.default_rng(3)
+    return Batch(states=frames(n).numpy(), actions=rng.integers(0, 6, n), returns=rng.normal(size=n).astype(np.float32),
+                 discounts=np.full(n, 0.99, np.float32), next_states=frames(n, 1).numpy(),
+                 streams=np.zeros(n, np.int64), slots=np.arange(n), weights=weights)
+
+
+def test_the_loss_is_the_importance_weighted_sum_of_per_sample_huber_losses():
+    weights = np.array([1.0, 0.5, 0.25, 0.0], np.float32)
+    agent = Agent(6, make_config("nature", {"precision": "fp32"}), CPU)
+    batch = batch_of(4, weights)
+    with torch.no_grad():
+        q = agent.online(torch.as_tensor(batch.states)).gather(1, torch.as_tensor(batch.actions)[:, None]).squeeze(1)
+        y = agent.targets(torch.as_tensor(batch.states), torch.as_tensor(batch.actions),
+                          torch.as_tensor(batch.returns), torch.as_tensor(batch.discounts),
+                          torch.as_tensor(batch.next_states))
+    td = (y - q).abs()
+    per_sample = torch.where(td <= 1, 0.5 * td ** 2, td - 0.5)
+    learned = agent.learn(batch)
+    torch.testing.assert_close(learned.loss, (torch.as_tensor(weights) * per_sample).sum())
+    torch.testing.assert_close(learned.priorities, td)  # the new priorities: each sample's |TD error|
+
+
+def test_max_grad_norm_clips_the_gradient_that_reaches_the_optimizer():
+    agent = Agent(6, make_config("nature", {"precision": "fp32", "max_grad_norm": 0.01}), CPU)
+    agent.learn(batch_of(8))
+    norm = torch.sqrt(sum((p.grad ** 2).sum() for p in agent.online.parameters()))
+    assert norm.item() == pytest.approx(0.01, rel=1e-3)  # clipped from well above
+    free = Agent(6, make_config("nature", {"precision": "fp32"}), CPU)
+    free.learn(batch_of(8))
+    assert torch.sqrt(sum((p.grad ** 2).sum() for p in free.online.parameters())).item() > 0.1
+
+
+def test_noisy_agent_draws_fresh_noise_each_step_from_its_own_generator():
+    agent = Agent(6, make_config("noisy", {"precision": "fp32"}), CPU)
+    obs = frames(3).numpy()
+    with torch.no_grad():
+        agent.act(obs, 0.0)
+        first = agent.online(torch.as_tensor(obs))
+        agent.act(obs, 0.0)
+        second = agent.online(torch.as_tensor(obs))
+    assert not torch.equal(first, second)  # new noise per acting step
+    saved = copy.deepcopy(agent.state_dict())
+    actions = [agent.act(obs, 0.0) for _ in range(5)]
+    agent.load_state_dict(saved)
+    assert all(np.array_equal(a, agent.act(obs, 0.0)) for a in actions)  # the generator is restored too
+    torch.manual_seed(123)  # the global RNG plays no part
+    agent.load_state_dict(saved)
+    assert np.array_equal(actions[0], agent.act(obs, 0.0))
+
+
+def test_adam_state_survives_a_round_trip_and_a_foreign_state_is_refused():
+    config = make_config("mdqn", {"precision": "fp32"})
+    agent = Agent(6, config, CPU)
+    assert isinstance(agent.optimizer, torch.optim.Adam)
+    assert agent.optimizer.param_groups[0]["eps"] == pytest.approx(0.01 / 32)
+    agent.learn(batch_of(4))
+    state = copy.deepcopy(agent.state_dict())
+    other = Agent(6, config, CPU)
+    other.load_state_dict(state)
+    a, b = agent.learn(batch_of(4)), other.learn(batch_of(4))
+    assert torch.equal(a.loss, b.loss)
+    rmsprop = Agent(6, make_config("nature", {"precision": "fp32"}), CPU)
+    with pytest.raises(ValueError):
+        rmsprop.load_state_dict(state)
+
+
+# --------------------------------------------------------------------------- settings
+def test_every_agent_has_a_summary_and_its_own_settings():
+    assert set(AGENT_SUMMARIES) == set(PRESETS)
+    configs = {name: make_config(name) for name in PRESETS}
+    assert configs["double"].double and configs["dueling"].dueling and configs["noisy"].noisy
+    assert configs["prioritized"].replay == "prioritized" and configs["mdqn"].munchausen
+    assert all(configs[name].preset == name for name in PRESETS)  # the run's config records the agent
+
+
+@pytest.mark.parametrize("changes, message", [
+    ({"munchausen": True, "double": True}, "munchausen and double"),
+    ({"munchausen": True, "n_step": 3}, "n_step"),
+])
+def test_combinations_that_make_no_sense_are_refused(changes, message):
+    with pytest.raises(UserError, match=message):
+        make_config("nature", changes)
+
+
+def test_noisy_with_epsilon_is_warned_about():
+    assert make_config("noisy").warnings() == []
+    [line] = make_config("noisy", {"epsilon_end": 0.1}).warnings()
+    assert "epsilon" in line and "\n" not in line
+
+
+# --------------------------------------------------------------------------- learning and resume
+def catch_values(preset: str, steps: int = 6_000) -> dict:
+    """The budget of test_train's Catch run (faster replay ratio and lr), on top of the preset."""
+    values = dict(game="catch", num_envs=4, total_frames=4 * steps, replay_capacity_steps=20_000,
+                  replay_start_steps=500, update_period_steps=1, target_update_period_steps=500,
+                  learning_rate=0.001, epsilon_decay_after_replay_start_steps=steps // 2 - 500,
+                  eval_period_frames=0, log_period_steps=1_000, heldout_states=100, checkpoint_period_frames=10**9,
+                  precision="fp32")
+    if not make_config(preset).noisy:
+        values["epsilon_end"] = 0.05
+    return values
+
+
+@pytest.mark.learning
+@pytest.mark.parametrize("preset", SUCCESSORS)
+def test_every_successor_solves_catch_like_dqn(tmp_path, preset):
+    """The same bar as test_dqn_solves_catch: 90% of the best return, greedy, over 20 episodes."""
+    config = make_config(preset, catch_values(preset))
+    trainer = Trainer(config, tmp_path, CPU, progress=False, tensorboard=False)
+    trainer.run()
+    result = evaluate(trainer.agent.online, config, episodes=20, epsilon=0.0, seed=123)
+    best = CatchVectorEnv(1).best_return
+    print(f"{preset}: mean greedy return {result.mean} of {best}")
+    assert result.mean >= 0.9 * best, f"{preset}: mean return {result.mean} < 90% of {best}"
+
+
+@pytest.mark.parametrize("preset", SUCCESSORS)
+def test_every_successor_trains_resumes_bit_for_bit_and_evaluates_on_a_real_rom(tmp_path, preset):
+    values = dict(game="demon_attack", num_envs=2, total_frames=4 * 1_200, replay_capacity_steps=4_000,
+                  replay_start_steps=300, batch_size=8, target_update_period_steps=200,
+                  epsilon_decay_after_replay_start_steps=500, eval_period_frames=0, log_period_steps=200,
+                  heldout_states=32, checkpoint_period_frames=10**9)
+    config = make_config(preset, values)
+    straight = Trainer(config, tmp_path / "straight", CPU, progress=False, tensorboard=False)
+    straight.run()
+    first = Trainer(config, tmp_path / "split", CPU, progress=False, tensorboard=False)
+    first.run(until_steps=700)
+    first.save_checkpoint()
+    first.metrics.close()
+    first.env.close()
+    resumed = Trainer.resume(tmp_path / "split", CPU, progress=False, tensorboard=False)
+    resumed.run()
+    for a, b in ((straight.agent.online, resumed.agent.online), (straight.agent.target, resumed.agent.target)):
+        for x, y in zip(a.state_dict().values(), b.state_dict().values(), strict=True):
+            assert torch.equal(x, y)
+    assert straight.counters == resumed.counters
+    if config.replay == "prioritized":
+        np.testing.assert_array_equal(straight.replay.sampler.tree.nodes, resumed.replay.sampler.tree.nodes)
+    for name in ("train.csv", "episodes.csv"):
+        drop = lambda text: [line.rsplit(",", 1)[0] if name == "train.csv" else line  # noqa: E731
+                             for line in text.splitlines()]
+        assert drop((tmp_path / "split" / name).read_text()) == drop((tmp_path / "straight" / name).read_text())
+    assert (tmp_path / "split" / "model.safetensors").exists()
+    from atari_dqn import api
+
+    policy = api.load_policy(tmp_path / "split")
+    assert policy.network.noisy is config.noisy
+    result = api.evaluate(policy, episodes=1, seed=0)
+    assert len(result.scores) == 1
