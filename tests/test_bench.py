@@ -39,3 +39,19 @@ def test_bench_text_report_is_one_aligned_line_per_number(capsys):
     assert len(names) == len(set(names)) and all(len(line.split()) == 2 for line in lines)
     starts = {line.index(line.split()[1], len(line.split()[0])) for line in lines}
     assert len(starts) == 1, "every value starts in the same column"
+
+
+def test_bench_of_the_prioritized_agent_prices_its_sampler(capsys):
+    """--agent measures that agent: prioritized replay adds its sum tree's bytes and reports what
+    drawing a minibatch and writing its priorities costs against one update (the issue's bar: 10%)."""
+    assert main(["bench", "--agent", "prioritized", "--game", "pong", "--seconds", "0.3", "--envs", "2",
+                 "--device", "cpu", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["agent"] == "prioritized"
+    tree_bytes_per_transition = 2 * 2**20 * 8 / 1_000_000  # 2^20 leaves for 1M transitions, two float64 per leaf
+    assert report["replay_bytes_per_transition"] == pytest.approx(
+        84 * 84 + 8 + 16 / 1_000_000 + tree_bytes_per_transition, rel=1e-6)
+    assert report["sampler_us"] > 0
+    assert report["sampler_share_of_update"] == pytest.approx(report["sampler_us"] * report["updates_per_s"] / 1e6)
+    assert report["sampler_share_of_update"] < 0.10
+    assert main(["bench", "--agent", "nosuch", "--seconds", "0.1"]) == 2

@@ -151,7 +151,9 @@ def format_report(report: dict[str, Any]) -> str:
     lines = []
     for key, value in report.items():
         text = f"{value:,.1f}" if isinstance(value, float) else str(value)
-        if key in ("loop_efficiency", "sampler_share_of_update"):
+        if key == "loop_efficiency":
             text = f"{value:.2f}"
+        elif key == "sampler_share_of_update":
+            text = f"{value:.1%}"
         lines.append(f"{key:30s} {text}")
     return "\n".join(lines)

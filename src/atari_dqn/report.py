@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from atari_dqn.config import PRESETS, make_config
+from atari_dqn.config import AGENT_SUMMARIES, PRESETS, make_config
 from atari_dqn.files import write_text
 from atari_dqn.games import display_name
 from atari_dqn.plots import plot_runs
@@ -116,9 +116,9 @@ def paper_deviations(run: RunData) -> list[str]:
         out.append(f"trained for {run.config.total_frames:,} frames, {run.config.total_frames / 2e6:.2g}% of the "
                    f"paper's 200,000,000")
     if run.config.preset in PRESETS and run.config.preset != "nature":
-        out.append(f"the {run.config.preset} preset")
-    out.append(f"precision {run.config.precision}: on CPUs with native bfloat16 the convolutions run in bfloat16 "
-               f"autocast (measured to change no greedy action of a trained network)")
+        out.append(f"the {run.config.preset} agent: {AGENT_SUMMARIES[run.config.preset]}")
+    out.append(f"precision {run.config.precision}: on CPUs with native bfloat16 the convolutions and the 512-unit layer run in "
+               f"bfloat16 autocast (measured to change no greedy action of a trained network)")
     out.append("evaluation during training: 5 episodes every 1M frames (the paper's released code: 125,000 "
                "steps every 250,000 agent steps)")
     return out
