@@ -222,3 +222,29 @@ def test_every_successor_trains_resumes_bit_for_bit_and_evaluates_on_a_real_rom(
     assert policy.network.noisy is config.noisy
     result = api.evaluate(policy, episodes=1, seed=0)
     assert len(result.scores) == 1
+
+
+def test_the_loop_wires_n_step_and_writes_each_minibatch_s_new_priorities(tmp_path):
+    values = dict(game="catch", num_envs=2, total_frames=4 * 700, replay_capacity_steps=2_000,
+                  replay_start_steps=300, batch_size=8, update_period_steps=4, eval_period_frames=0,
+                  log_period_steps=200, heldout_states=16, checkpoint_period_frames=10**9, precision="fp32",
+                  n_step=3)
+    trainer = Trainer(make_config("prioritized", values), tmp_path, CPU, progress=False, tensorboard=False)
+    assert trainer.replay.n_step == 3
+    seen: list[np.ndarray] = []
+    update = trainer.replay.update_priorities
+
+    def recording(batch, priorities):
+        seen.append(batch.streams * trainer.replay.slots_per_stream + batch.slots)
+        update(batch, priorities)
+
+    trainer.replay.update_priorities = recording
+    trainer.run()
+    assert len(seen) == trainer.counters.updates == (700 - 300) // 4
+    sampler = trainer.replay.sampler
+    leaves = sampler.tree.leaves
+    touched = np.unique(np.concatenate(seen))
+    still_valid = touched[trainer.replay.valid.reshape(-1)[touched]]
+    assert len(still_valid) > 50
+    assert (leaves[still_valid] != 1.0).mean() > 0.9  # written from the losses, no longer the entry priority
+    assert sampler.max_priority != 1.0
