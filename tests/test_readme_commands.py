@@ -8,7 +8,8 @@ directory, as a user would type them, with only the budget cut: a training run g
 gives, it must give exactly that line. A run directory a command names that no earlier command
 made (the README's 2M-frame example run) is first trained at the tiny budget.
 
-Commands that are not the tool's are checked for what they are: `make test` is this suite,
+Commands that are not the tool's are checked for what they are: `make test` is this suite
+(`make test-learning` its learning runs),
 `. .venv/bin/activate` must exist, `tensorboard` must start, an install command must name the
 index it promises, and the measurement scripts must answer `--help`. Inline `atari-dqn ...` in
 the prose must parse with the real parser.
@@ -153,9 +154,10 @@ class Session:
     def _make(self, argv: list[str]) -> None:
         target = next((a for a in argv[1:] if "=" not in a), "all")
         lines = _make_expansion(argv)
-        if target == "test":
-            assert any("pytest" in line for line in lines)
-            self.log.append("make test -> this suite")
+        if target in ("test", "test-learning"):  # this suite, or its marked learning runs: not run again here
+            marker = '-m "not learning"' if target == "test" else "-m learning"
+            assert any("pytest" in line and marker in line for line in lines), lines
+            self.log.append(f"make {target} -> this suite ({marker})")
             return
         if target == "install":
             index = next(a.split("=", 1)[1] for a in argv if a.startswith("TORCH_INDEX="))
