@@ -34,8 +34,8 @@ eval: install
 tensorboard: install
 	$(BIN)/tensorboard --logdir $(dir $(RUN))
 
-# `make test` stays under 15 minutes on 2 cores; `make test-learning` adds each successor agent
-# learning Catch (about 17 minutes more). CI runs both.
+# `make test` stays under 15 minutes on 2 cores (CI runs it); `make test-learning` runs each
+# successor agent learning Catch to DQN's bar (about 17 minutes more).
 test: install
 	$(BIN)/python -m pytest -q -m "not learning"
 
