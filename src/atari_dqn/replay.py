@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from atari_dqn.samplers import UniformSampler
+from atari_dqn.samplers import UniformSampler, tree_leaves
 
 _SLOT_ARRAYS = ("actions", "rewards", "terminal", "valid", "final")
 
@@ -56,7 +56,7 @@ def memory_bytes(capacity_steps: int, num_streams: int, frame_shape: tuple[int, 
     per slot one frame, the action (1 byte), the reward (4) and three flags (1 each); with
     prioritized sampling, its sum tree (two float64 nodes per leaf, leaves rounded up to a power of 2)."""
     slots = capacity_steps // num_streams * num_streams
-    tree = 2 * (1 << max(0, (slots - 1).bit_length())) * 8 if prioritized else 0
+    tree = 2 * tree_leaves(slots) * 8 if prioritized else 0
     return slots * (int(np.prod(frame_shape)) + 1 + 4 + 3) + num_streams * 8 + tree
 
 
@@ -169,8 +169,8 @@ class ReplayMemory:
         for _ in range(max_tries):
             s, p, prob = self.sampler.draw(self, batch_size - have)
             ok, r, d, nxt = self._window(s, p)
-            prob = np.zeros(len(s)) if prob is None else prob
-            parts.append((s[ok], p[ok], r[ok], d[ok], nxt[ok], prob[ok]))
+            # probabilities only matter to a prioritized sampler; a uniform one has none (s[ok] holds the place)
+            parts.append((s[ok], p[ok], r[ok], d[ok], nxt[ok], s[ok] if prob is None else prob[ok]))
             have += int(ok.sum())
             if have >= batch_size:
                 break

@@ -22,6 +22,11 @@ if TYPE_CHECKING:
     from atari_dqn.replay import ReplayMemory
 
 
+def tree_leaves(size: int) -> int:
+    """The leaves a SumTree of `size` holds: `size` rounded up to a power of two."""
+    return 1 << max(0, (size - 1).bit_length())
+
+
 class SumTree:
     """A complete binary tree of sums over `size` non-negative leaves, in one float64 array.
 
@@ -32,7 +37,7 @@ class SumTree:
 
     def __init__(self, size: int) -> None:
         self.size = size
-        self.first_leaf = 1 << max(0, (size - 1).bit_length())
+        self.first_leaf = tree_leaves(size)
         self.depth = self.first_leaf.bit_length() - 1
         self.nodes = np.zeros(2 * self.first_leaf, dtype=np.float64)
 

@@ -251,7 +251,7 @@ class Trainer:
                         self.heldout = replay.sample(c.heldout_states).states
                     due = n.learn_start_updates + (n.steps - n.learn_start_steps) // c.update_period_steps
                     while n.updates < due:
-                        batch = replay.sample(c.batch_size, beta=priority_beta(c, n.steps))
+                        batch = replay.sample(c.batch_size, beta=priority_beta(c, n.steps) if prioritized else 1.0)
                         loss, mean_q, priorities = agent.learn(batch)
                         if prioritized:  # the one sync per update that prioritized replay needs
                             replay.update_priorities(batch, priorities.cpu().numpy())
