@@ -123,6 +123,9 @@ UNITLESS_INTS = {
     "batch_size",  # transitions per minibatch
     "eval_episodes",  # episodes
     "periodic_eval_episodes",  # episodes
+    "c51_atoms", "qr_quantiles",  # points of a return distribution
+    "iqn_tau_samples", "iqn_target_tau_samples", "iqn_acting_tau_samples",  # fractions tau per state
+    "iqn_embedding_dim",  # cosine features
     "heldout_states",  # states
     "keep_checkpoints",  # checkpoints
 }

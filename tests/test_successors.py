@@ -41,7 +41,7 @@ def targets(agent: Agent, returns, discounts, actions) -> torch.Tensor:
     n = len(returns)
     with torch.no_grad():
         return agent.targets(frames(n), torch.tensor(actions), torch.tensor(returns, dtype=torch.float32),
-                             torch.tensor(discounts, dtype=torch.float32), frames(n, 1))
+                             torch.tensor(discounts, dtype=torch.float32), frames(n, 1))[:, 0]
 
 
 # --------------------------------------------------------------------------- the target rules
@@ -87,7 +87,7 @@ def test_the_loss_is_the_importance_weighted_sum_of_per_sample_huber_losses():
         q = agent.online(torch.as_tensor(batch.states)).gather(1, torch.as_tensor(batch.actions)[:, None]).squeeze(1)
         y = agent.targets(torch.as_tensor(batch.states), torch.as_tensor(batch.actions),
                           torch.as_tensor(batch.returns), torch.as_tensor(batch.discounts),
-                          torch.as_tensor(batch.next_states))
+                          torch.as_tensor(batch.next_states))[:, 0]
     td = (y - q).abs()
     per_sample = torch.where(td <= 1, 0.5 * td ** 2, td - 0.5)
     learned = agent.learn(batch)

@@ -2,18 +2,21 @@
 
 The update of Mnih et al. 2015, Algorithm 1, with the successors as switches of the config:
 
-    y = r + gamma^n * max_a' Q_target(s', a')          (y = r at a terminal: its discount is 0)
-        double:     Q_target(s', argmax_a' Q_online(s', a'))        (van Hasselt et al. 2016)
-        munchausen: r + alpha * clip(tau log pi(a|s), l0, 0)
-                      + gamma * sum_a' pi(a'|s') (Q_target(s', a') - tau log pi(a'|s')),
-                    pi = softmax(Q_target / tau)                      (Vieillard et al. 2020)
-    loss = sum over the minibatch of w_i * Huber(y_i - Q(s_i, a_i))   (w = 1 unless prioritized)
+    a* = argmax_a' Q_target(s', a')                 double: argmax_a' Q_online(s', a')
+    y  = r + gamma^n * Z_target(s', a*)             (y = r at a terminal: its discount is 0)
+         munchausen: r + alpha * clip(tau log pi(a|s), l0, 0)
+                       + gamma * sum_a' pi(a'|s') (Q_target(s', a') - tau log pi(a'|s')),
+                     pi = softmax(Q_target / tau)                      (Vieillard et al. 2020)
+    loss = sum (or mean) over the minibatch of w_i * L(Z(s_i, a_i), y_i)  (w = 1 unless prioritized)
     one optimizer step on the online network (its gradient clipped when max_grad_norm > 0)
 
-The network (plain or dueling head, noisy or not) comes from `networks.build_network`, the
-sampling (and so the weights w) from the replay memory's sampler, n from the memory's returns.
-The Huber loss is the paper's clipping of the TD error to [-1, 1]: its gradient is the clipped
-error. It is summed, not averaged, over the minibatch, as DeepMind's released code did.
+Z is what the value head (`values.py`) makes of the network's outputs: one Q (L the Huber loss,
+the paper's clipping of the TD error to [-1, 1]), C51's atoms (y projected onto them, L the
+cross-entropy), or quantiles (QR-DQN, IQN: L the quantile Huber loss); Q is Z's mean. The
+network (plain or dueling head, noisy or not) comes from `networks.build_network`, the sampling
+(and so the weights w) from the replay memory's sampler, n from the memory's returns. Nature's
+loss is summed over the minibatch, as DeepMind's released code did; the Adam agents' papers
+average it (`loss_reduction`).
 """
 
 from __future__ import annotations
@@ -37,25 +40,31 @@ def epsilon_greedy(network: QNetwork, observations: np.ndarray, epsilon: float, 
     """A random action with probability epsilon, else the greedy one; all K envs in one forward pass.
 
     A noisy network draws fresh noise (from `generator`) for each call: one sample for the K envs.
-    The forward pass is skipped when every env explores (the random start of training).
+    IQN draws its K acting taus so too. The forward pass is skipped when every env explores (the
+    random start of training).
     """
     count = len(observations)
     explore = rng.random(count) < epsilon
     actions = rng.integers(0, network.num_actions, size=count)
-    if network.noise_on:
-        network.reset_noise(generator)
+    if network.stochastic:
+        network.resample(generator)
     if not explore.all():
         greedy = network(torch.as_tensor(observations, device=device)).argmax(dim=1).cpu().numpy()
         actions = np.where(explore, actions, greedy)
     return actions
 
 
+def take(outputs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    """Each row's outputs (B, A, M) at its action (B,): (B, M)."""
+    return outputs[torch.arange(len(actions), device=actions.device), actions]
+
+
 class Learned(NamedTuple):
     """What one update reports, as tensors on the agent's device (nothing synced)."""
 
-    loss: torch.Tensor  # the minibatch's (weighted) summed Huber loss
+    loss: torch.Tensor  # the minibatch's (weighted) loss, summed over it
     mean_q: torch.Tensor  # mean Q of the taken actions
-    priorities: torch.Tensor  # (B,) |y - Q(s, a)|: each sample's new priority
+    priorities: torch.Tensor  # (B,) each sample's new priority (|y - Q(s, a)|, or its distributional loss)
 
 
 class Agent:
@@ -89,37 +98,50 @@ class Agent:
         if self.online.noisy:  # fresh noise for this update, independent in the two networks
             self.online.reset_noise(self.generator)
             self.target.reset_noise(self.generator)
+        value = self.value
 
-        q_taken = self.online(states).gather(1, actions[:, None]).squeeze(1)
+        taus = value.draw_taus(len(states), value.tau_samples, self.generator)  # IQN's N fractions; else None
+        predicted = take(self.online.outputs(states, taus), actions)  # (B, M): Z(s, a)
         with torch.no_grad():
-            targets = self.targets(states, actions, returns, discounts, next_states)
-        per_sample = F.huber_loss(q_taken, targets, reduction="none", delta=1.0)
-        loss = per_sample.sum() if batch.weights is None else (to(batch.weights) * per_sample).sum()
+            targets = self.targets(states, actions, returns, discounts, next_states)  # (B, M')
+        per_sample = value.loss(predicted, targets, taus)
+        weighted = per_sample if batch.weights is None else to(batch.weights) * per_sample
+        loss = weighted.sum() if self.config.loss_reduction == "sum" else weighted.mean()
 
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if self.config.max_grad_norm > 0:
             torch.nn.utils.clip_grad_norm_(self.online.parameters(), self.config.max_grad_norm)
         self.optimizer.step()
-        q_taken = q_taken.detach()
-        return Learned(loss.detach(), q_taken.mean(), (targets - q_taken).abs())
+        predicted = predicted.detach()
+        return Learned(weighted.detach().sum(), value.q(predicted).mean(),
+                       value.priorities(per_sample.detach(), predicted, targets))
 
     def targets(self, states: torch.Tensor, actions: torch.Tensor, returns: torch.Tensor,
                 discounts: torch.Tensor, next_states: torch.Tensor) -> torch.Tensor:
-        """The bootstrap targets y of the module docstring: the target rule chosen by the config."""
-        c = self.config
-        next_q = self.target(next_states)
-        if c.munchausen:
+        """The bootstrap targets y (B, M') of the module docstring: the target rule chosen by the config."""
+        c, value = self.config, self.value
+        if c.munchausen:  # one value per action (the config refuses a distribution with it)
             tau = c.munchausen_tau
+            next_q = self.target(next_states)
             log_pi_next = F.log_softmax(next_q / tau, dim=1)
             soft_next = (log_pi_next.exp() * (next_q - tau * log_pi_next)).sum(dim=1)
             log_pi = F.log_softmax(self.target(states) / tau, dim=1).gather(1, actions[:, None]).squeeze(1)
             bonus = c.munchausen_alpha * (tau * log_pi).clamp(min=c.munchausen_clip, max=0.0)
-            return returns + bonus + discounts * soft_next
-        if c.double:
-            best = self.online(next_states).argmax(dim=1, keepdim=True)
-            return returns + discounts * next_q.gather(1, best).squeeze(1)
-        return returns + discounts * next_q.max(dim=1).values
+            return (returns + bonus + discounts * soft_next)[:, None]
+        count, draw = len(next_states), value.draw_taus
+        next_out = self.target.outputs(next_states, draw(count, value.target_tau_samples, self.generator))
+        if c.double or value.acting_tau_samples:  # IQN picks a* by K fractions of its own
+            chooser = self.online if c.double else self.target
+            next_q = value.q(chooser.outputs(next_states, draw(count, value.acting_tau_samples, self.generator)))
+        else:
+            next_q = value.q(next_out)
+        return value.bootstrap(take(next_out, next_q.argmax(dim=1)), returns, discounts)
+
+    @property
+    def value(self) -> Any:
+        """The value head (values.py) both networks share."""
+        return self.online.value
 
     def sync_target(self) -> None:
         """Copy the online weights into the target network."""

@@ -36,7 +36,8 @@ class Config:
     game: str = _f("demon_attack", "ALE ROM id (any spelling is normalized by games.normalize_game)")
     protocol: str = _f("nature", "training/evaluation protocol (see envs.PROTOCOLS)", choices=("nature", "sticky"))
     preset: str = _f("nature", "the agent (preset) these settings started from: --agent picks it",
-                     choices=("nature", "report", "double", "dueling", "prioritized", "noisy", "mdqn"))
+                     choices=("nature", "report", "double", "dueling", "prioritized", "noisy", "mdqn",
+                              "c51", "qrdqn", "iqn", "rainbow", "dopamine-rainbow"))
     seed: int = _f(0, "seed of every random number generator of the run", min=0, max=2**31 - 1)
     num_envs: int = _f(4, "K, environments stepped together (one replay stream each)", min=1, max=256)
     total_frames: int = _f(200_000_000, "training length in emulator frames (Nature: 50M agent steps = 200M frames)",
@@ -69,6 +70,8 @@ class Config:
     adam_epsilon: float = _f(0.01 / 32, "Adam's epsilon (added to the root of the squared-gradient average)",
                              min=0.0, max=1.0)
     max_grad_norm: float = _f(0.0, "clip the gradient to this global L2 norm before each step (0: no clipping)", min=0.0)
+    loss_reduction: str = _f("sum", "the minibatch's loss: summed (DeepMind's DQN code) or averaged (the Adam "
+                             "agents' papers, whose Adam epsilon assumes it)", choices=("sum", "mean"))
 
     # DQN's successors: each one switch (docs/deviations.md says where each departs from its paper).
     double: bool = _f(False, "Double DQN: the online network picks the bootstrap action, the target network values it")
@@ -86,11 +89,29 @@ class Config:
     priority_beta_anneal_steps: int = _f(
         0, "agent steps, from the replay start, over which beta rises linearly to 1 (0: until the end of training)",
         min=0)
-    priority_epsilon: float = _f(1e-6, "prioritized replay: priority = |TD error| + this", min=0.0, max=1.0)
+    priority_beta_end: float = _f(1.0, "prioritized replay: the importance-weight exponent at the end of its anneal",
+                                  min=0.0, max=1.0)
+    priority_epsilon: float = _f(1e-6, "prioritized replay: priority = |TD error| (or the distributional loss) + this",
+                                 min=0.0, max=1.0)
     munchausen: bool = _f(False, "Munchausen DQN: soft target plus the scaled log-policy bonus")
     munchausen_tau: float = _f(0.03, "Munchausen: softmax temperature (entropy scale)", min=1e-6, max=100.0)
     munchausen_alpha: float = _f(0.9, "Munchausen: weight of the log-policy bonus", min=0.0, max=1.0)
     munchausen_clip: float = _f(-1.0, "Munchausen: lower clip of tau * log pi (the upper one is 0)", max=0.0)
+
+    # The value head: one Q per action, or a distribution of returns (values.py).
+    distribution: str = _f("none", "what the network predicts per action: one Q (none), C51's atoms (c51), "
+                           "quantiles at fixed fractions (qr) or at sampled ones (iqn)",
+                           choices=("none", "c51", "qr", "iqn"))
+    c51_atoms: int = _f(51, "C51: atoms of the return distribution", min=2, max=1001)
+    c51_v_min: float = _f(-10.0, "C51: the lowest atom (a return, in clipped-reward units)")
+    c51_v_max: float = _f(10.0, "C51: the highest atom")
+    qr_quantiles: int = _f(200, "QR-DQN: quantiles per action", min=1, max=1000)
+    quantile_kappa: float = _f(1.0, "QR-DQN and IQN: the quantile Huber loss's threshold kappa", min=1e-6, max=100.0)
+    iqn_tau_samples: int = _f(64, "IQN: N, fractions sampled for each state's prediction", min=1, max=1000)
+    iqn_target_tau_samples: int = _f(64, "IQN: N', fractions sampled for each target", min=1, max=1000)
+    iqn_acting_tau_samples: int = _f(32, "IQN: K, fractions sampled to choose an action (acting and the target's a*)",
+                                     min=1, max=1000)
+    iqn_embedding_dim: int = _f(64, "IQN: cosine features of each fraction tau", min=1, max=1024)
 
     # Exploration.
     epsilon_schedule: str = _f("linear", "shape of the epsilon decay", choices=("linear", "exponential"))
@@ -131,6 +152,11 @@ class Config:
         if self.munchausen and self.n_step > 1:
             raise UserError("munchausen with n_step > 1 is not defined by its paper (Vieillard et al. 2020 use "
                             "one-step targets); choose one")
+        if self.distribution != "none" and self.munchausen:
+            raise UserError(f"munchausen and distribution={self.distribution} do not combine here: its soft "
+                            f"target is defined on one Q per action (M-IQN is not built)")
+        if not self.c51_v_min < self.c51_v_max:
+            raise UserError(f"c51_v_min ({self.c51_v_min}) must be below c51_v_max ({self.c51_v_max})")
         need = min_slots_per_stream(self.history_frames, self.n_step)
         if self.replay_capacity_steps // self.num_envs < need:
             raise UserError(f"replay_capacity_steps ({self.replay_capacity_steps:,}) is too small for "
@@ -168,6 +194,10 @@ REPORT_CITATION = (f"L. Tonelli, F. Scaffidi Muta, V. Todorova and F. Kulka, \"{
 # Each agent's settings, as changes to the Nature table. The successors follow their papers'
 # Atari settings (../shared/reference/dqn-settings.md, "Extensions"); docs/deviations.md lists
 # every departure, and the report preset's choices.
+def _ADAM(learning_rate: float, epsilon: float = 0.01 / 32) -> dict[str, Any]:  # noqa: N802
+    return {"optimizer": "adam", "learning_rate": learning_rate, "adam_epsilon": epsilon, "loss_reduction": "mean"}
+
+
 _TUNED_DOUBLE = {"target_update_period_steps": 30_000, "epsilon_end": 0.01, "eval_epsilon": 0.001}
 PRESETS: dict[str, dict[str, Any]] = {
     "nature": {},
@@ -193,7 +223,33 @@ PRESETS: dict[str, dict[str, Any]] = {
     "mdqn": {"munchausen": True, "munchausen_tau": 0.03, "munchausen_alpha": 0.9, "munchausen_clip": -1.0,
              "optimizer": "adam", "learning_rate": 0.00005, "adam_epsilon": 0.01 / 32,
              "replay_start_steps": 20_000, "target_update_period_steps": 8_000, "epsilon_end": 0.01,
-             "epsilon_decay_after_replay_start_steps": 250_000, "eval_epsilon": 0.001},
+             "epsilon_decay_after_replay_start_steps": 250_000, "eval_epsilon": 0.001, "loss_reduction": "mean"},
+    # The distributional agents, on Nature DQN's schedule with DQN Zoo's epsilons (0.01, eval 0.001)
+    # and the papers' Adam; their losses are averaged over the minibatch, as Adam's 0.01/32 assumes.
+    # Bellemare et al. 2017: 51 atoms on [-10, 10].
+    "c51": {"distribution": "c51", "c51_atoms": 51, "c51_v_min": -10.0, "c51_v_max": 10.0, **_ADAM(0.00025),
+            "epsilon_end": 0.01, "eval_epsilon": 0.001},
+    # Dabney et al. 2018a: 200 quantiles, kappa 1.
+    "qrdqn": {"distribution": "qr", "qr_quantiles": 200, "quantile_kappa": 1.0, **_ADAM(0.00005),
+              "epsilon_end": 0.01, "eval_epsilon": 0.001},
+    # Dabney et al. 2018b: N = N' = 64, K = 32, 64 cosines, kappa 1.
+    "iqn": {"distribution": "iqn", "iqn_tau_samples": 64, "iqn_target_tau_samples": 64, "iqn_acting_tau_samples": 32,
+            "iqn_embedding_dim": 64, "quantile_kappa": 1.0, **_ADAM(0.00005), "epsilon_end": 0.01,
+            "eval_epsilon": 0.001},
+    # Hessel et al. 2018, Table 1: all six on one agent; 80K frames before learning, target every
+    # 32K frames, no epsilon (noisy layers explore), eval epsilon 0.001 as in its evaluation.
+    "rainbow": {"double": True, "replay": "prioritized", "priority_alpha": 0.5, "priority_beta_start": 0.4,
+                "dueling": True, "n_step": 3, "noisy": True, "noisy_sigma0": 0.5, "distribution": "c51",
+                "c51_atoms": 51, "c51_v_min": -10.0, "c51_v_max": 10.0, **_ADAM(0.0000625, 1.5e-4),
+                "replay_start_steps": 20_000, "target_update_period_steps": 8_000,
+                "epsilon_start": 0.0, "epsilon_end": 0.0, "eval_epsilon": 0.001},
+    # Dopamine's rainbow.gin: n-step + prioritized (priority sqrt(loss), weights 1/sqrt(P): alpha
+    # 0.5 and a fixed beta of 0.5) + C51 only, on Dopamine's schedule and the sticky protocol.
+    "dopamine-rainbow": {"protocol": "sticky", "replay": "prioritized", "priority_alpha": 0.5,
+                         "priority_beta_start": 0.5, "priority_beta_end": 0.5, "n_step": 3, "distribution": "c51",
+                         "c51_atoms": 51, "c51_v_min": -10.0, "c51_v_max": 10.0, **_ADAM(0.0000625, 1.5e-4),
+                         "replay_start_steps": 20_000, "target_update_period_steps": 8_000, "epsilon_end": 0.01,
+                         "epsilon_decay_after_replay_start_steps": 250_000, "eval_epsilon": 0.001},
 }
 
 # One line per agent for `atari-dqn agents`: its paper and what differs from `nature`.
@@ -208,6 +264,16 @@ AGENT_SUMMARIES: dict[str, str] = {
     "noisy": "Fortunato et al. 2018, NoisyNet-DQN: noisy head layers (sigma0 0.5) instead of epsilon-greedy",
     "mdqn": "Vieillard et al. 2020, Munchausen DQN (tau 0.03, alpha 0.9, clip -1) with Adam lr 5e-5 on "
             "Dopamine's DQN settings",
+    "c51": "Bellemare et al. 2017, C51: a categorical return distribution on 51 atoms in [-10, 10], "
+           "cross-entropy loss, Adam lr 2.5e-4, epsilon 0.01 (eval 0.001)",
+    "qrdqn": "Dabney et al. 2018, QR-DQN: 200 return quantiles, quantile Huber loss, Adam lr 5e-5, "
+             "epsilon 0.01 (eval 0.001)",
+    "iqn": "Dabney et al. 2018, IQN: quantiles at sampled fractions (N = N' = 64, K = 32), Adam lr 5e-5, "
+           "epsilon 0.01 (eval 0.001)",
+    "rainbow": "Hessel et al. 2018, Rainbow: double, prioritized, dueling, 3-step, noisy, C51; Adam lr 6.25e-5; "
+               "learning after 80K frames, target every 32K frames",
+    "dopamine-rainbow": "Dopamine's Rainbow: 3-step, prioritized, C51 only, Adam lr 6.25e-5, epsilon 0.01 "
+                        "over 1M frames, sticky actions",
 }
 
 FIELDS: dict[str, dataclasses.Field] = {f.name: f for f in dataclasses.fields(Config)}

@@ -10,6 +10,11 @@ A Q-network is a torso (the three convolutions: pixels to 3,136 features) follow
 - either with `noisy` linear layers: factorized Gaussian noise on every weight and bias
   (Fortunato et al. 2018), redrawn by `reset_noise` from a generator the caller owns.
 
+The head gives M numbers per action, as the value head (`values.py`: none, c51, qr, iqn) asks:
+one Q, 51 atoms' logits, 200 quantiles. IQN puts a `TauEmbedding` between torso and head: the
+torso's features are multiplied by an embedding of each fraction tau, and the head runs once per
+(state, tau) pair (Dabney et al. 2018b, eq. 4).
+
 PyTorch's default layer initialisation, uniform in +-1/sqrt(fan_in) for weights and biases, is
 the same as the Torch7 default that DeepMind's released DQN code used.
 
@@ -26,6 +31,8 @@ from typing import Any, Mapping
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from atari_dqn.values import ScalarValue, make_value
 
 HIDDEN_UNITS = 512
 
@@ -95,12 +102,13 @@ def _linear(in_features: int, out_features: int, noisy_sigma0: float | None) -> 
 
 
 class PlainHead(nn.Module):
-    """fc 512 + ReLU (`hidden`), then a linear layer to one value per action (`values`)."""
+    """fc 512 + ReLU (`hidden`), then a linear layer to M values per action (`values`: B, A * M)."""
 
-    def __init__(self, in_features: int, num_actions: int, noisy_sigma0: float | None = None) -> None:
+    def __init__(self, in_features: int, num_actions: int, noisy_sigma0: float | None = None,
+                 outputs_per_action: int = 1) -> None:
         super().__init__()
         self.hidden_layer = nn.Sequential(_linear(in_features, HIDDEN_UNITS, noisy_sigma0), nn.ReLU())
-        self.out = _linear(HIDDEN_UNITS, num_actions, noisy_sigma0)
+        self.out = _linear(HIDDEN_UNITS, num_actions * outputs_per_action, noisy_sigma0)
         self.hidden_features = HIDDEN_UNITS
 
     def hidden(self, features: torch.Tensor) -> torch.Tensor:
@@ -111,18 +119,21 @@ class PlainHead(nn.Module):
 
 
 class DuelingHead(nn.Module):
-    """Two streams of fc 512 + ReLU; Q = V + (A - mean_a A) (Wang et al. 2016, eq. 9).
+    """Two streams of fc 512 + ReLU; Q = V + (A - mean_a A) (Wang et al. 2016, eq. 9), for each
+    of the M outputs per action (Rainbow combines the atoms' logits so).
 
     The hidden output is both streams side by side (B, 1024): value stream first. The gradient
     that flows back into the torso is scaled by 1/sqrt(2), as in the paper (section 4.2).
     """
 
-    def __init__(self, in_features: int, num_actions: int, noisy_sigma0: float | None = None) -> None:
+    def __init__(self, in_features: int, num_actions: int, noisy_sigma0: float | None = None,
+                 outputs_per_action: int = 1) -> None:
         super().__init__()
+        self.num_actions, self.outputs_per_action = num_actions, outputs_per_action
         self.value_hidden = nn.Sequential(_linear(in_features, HIDDEN_UNITS, noisy_sigma0), nn.ReLU())
         self.advantage_hidden = nn.Sequential(_linear(in_features, HIDDEN_UNITS, noisy_sigma0), nn.ReLU())
-        self.value_out = _linear(HIDDEN_UNITS, 1, noisy_sigma0)
-        self.advantage_out = _linear(HIDDEN_UNITS, num_actions, noisy_sigma0)
+        self.value_out = _linear(HIDDEN_UNITS, outputs_per_action, noisy_sigma0)
+        self.advantage_out = _linear(HIDDEN_UNITS, num_actions * outputs_per_action, noisy_sigma0)
         self.hidden_features = 2 * HIDDEN_UNITS
 
     def hidden(self, features: torch.Tensor) -> torch.Tensor:
@@ -131,9 +142,24 @@ class DuelingHead(nn.Module):
         return torch.cat([self.value_hidden(features), self.advantage_hidden(features)], dim=1)
 
     def values(self, hidden: torch.Tensor) -> torch.Tensor:
-        value = self.value_out(hidden[:, :HIDDEN_UNITS])
-        advantage = self.advantage_out(hidden[:, HIDDEN_UNITS:])
-        return value + advantage - advantage.mean(dim=1, keepdim=True)
+        rows, m = len(hidden), self.outputs_per_action
+        value = self.value_out(hidden[:, :HIDDEN_UNITS]).view(rows, 1, m)
+        advantage = self.advantage_out(hidden[:, HIDDEN_UNITS:]).view(rows, self.num_actions, m)
+        return (value + advantage - advantage.mean(dim=1, keepdim=True)).view(rows, -1)
+
+
+class TauEmbedding(nn.Module):
+    """IQN's phi(tau) = ReLU(sum_i cos(pi i tau) w_i + b), i = 0..n-1 (Dabney et al. 2018b, eq. 4):
+    fractions (B, T) to (B, T, features), which multiply the torso's features."""
+
+    def __init__(self, embedding_dim: int, features: int) -> None:
+        super().__init__()
+        self.register_buffer("frequencies", torch.pi * torch.arange(embedding_dim, dtype=torch.float32),
+                             persistent=False)
+        self.linear = nn.Linear(embedding_dim, features)
+
+    def forward(self, taus: torch.Tensor) -> torch.Tensor:
+        return F.relu(self.linear(torch.cos(taus[..., None] * self.frequencies)))
 
 
 HEADS = {"plain": PlainHead, "dueling": DuelingHead}
@@ -144,16 +170,25 @@ _LEGACY_KEYS = {"torso.fc.0.weight": "head.hidden_layer.0.weight", "torso.fc.0.b
 
 
 class QNetwork(nn.Module):
-    """Torso and head: uint8 observations (B, history, 84, 84) to action values (B, A)."""
+    """Torso and head: uint8 observations (B, history, 84, 84) to action values (B, A), and to
+    the value head's M outputs per action (`outputs`: B, A, M)."""
 
     def __init__(self, num_actions: int, history_frames: int = 4,
                  frame_shape: tuple[int, int] = (84, 84), *, bf16: bool = False, dueling: bool = False,
-                 noisy_sigma0: float | None = None) -> None:
+                 noisy_sigma0: float | None = None, value: Any = None) -> None:
         super().__init__()
         self.num_actions = num_actions
         self.bf16 = bf16
+        self.value = ScalarValue() if value is None else value
         self.torso = NatureTorso(history_frames, frame_shape)
-        self.head = HEADS["dueling" if dueling else "plain"](self.torso.out_features, num_actions, noisy_sigma0)
+        self.tau_embedding: TauEmbedding | None = None
+        if self.value.embedding_dim:  # IQN
+            self.tau_embedding = TauEmbedding(self.value.embedding_dim, self.torso.out_features)
+            acting = self.value.acting_tau_samples
+            self.register_buffer("acting_taus", (torch.arange(acting, dtype=torch.float32) + 0.5) / acting,
+                                 persistent=False)
+        self.head = HEADS["dueling" if dueling else "plain"](self.torso.out_features, num_actions, noisy_sigma0,
+                                                             self.value.outputs)
         self.noisy_layers = [m for m in self.modules() if isinstance(m, NoisyLinear)]
         self.eval_noise = True  # noisy layers keep their noise in eval mode (build_network: config.noisy_eval)
         if bf16:
@@ -164,20 +199,61 @@ class QNetwork(nn.Module):
         return bool(self.noisy_layers)
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
-        return self.head.values(self.features(frames))
+        """Action values (B, A): the value head's reading of the outputs (IQN: at the acting taus)."""
+        return self.value.q(self.outputs(frames))
 
-    def features(self, frames: torch.Tensor) -> torch.Tensor:
-        """The last hidden layer (B, 512; dueling: B, 1024) in float32: what the output layer reads."""
+    def outputs(self, frames: torch.Tensor, taus: torch.Tensor | None = None) -> torch.Tensor:
+        """The M numbers per action (B, A, M) the value head reads; IQN: one per fraction of
+        `taus` (B, T), or of the acting taus when None."""
+        return self._outputs(frames, self.features(frames, taus))
+
+    def _outputs(self, frames: torch.Tensor, hidden: torch.Tensor) -> torch.Tensor:
+        out = self.head.values(hidden)
+        if self.tau_embedding is None:
+            return out.view(len(frames), self.num_actions, -1)
+        return out.view(len(frames), -1, self.num_actions).transpose(1, 2)
+
+    def features(self, frames: torch.Tensor, taus: torch.Tensor | None = None) -> torch.Tensor:
+        """The last hidden layer (B, 512; dueling: B, 1024; IQN: B * T rows) in float32: what the
+        output layer reads."""
         if not self.bf16:
-            return self.head.hidden(self.torso(frames))
+            return self._hidden(self.torso(frames), taus)
         with torch.autocast(frames.device.type, dtype=torch.bfloat16):
-            hidden = self.head.hidden(self.torso(frames.contiguous(memory_format=torch.channels_last)))
+            hidden = self._hidden(self.torso(frames.contiguous(memory_format=torch.channels_last)), taus)
         return hidden.float()
+
+    def _hidden(self, features: torch.Tensor, taus: torch.Tensor | None) -> torch.Tensor:
+        if self.tau_embedding is not None:
+            if taus is None:
+                taus = self.acting_taus.expand(len(features), -1)
+            features = (features[:, None, :] * self.tau_embedding(taus)).flatten(0, 1)
+        return self.head.hidden(features)
+
+    def features_and_q(self, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The last hidden layer (B, H; IQN: averaged over the acting taus) and the action values (B, A)."""
+        hidden = self.features(frames)
+        q = self.value.q(self._outputs(frames, hidden))
+        if self.tau_embedding is not None:
+            hidden = hidden.view(len(frames), -1, hidden.shape[-1]).mean(dim=1)
+        return hidden, q
 
     def reset_noise(self, generator: torch.Generator | None = None) -> None:
         """Fresh noise in every noisy layer (nothing for a network without them)."""
         for layer in self.noisy_layers:
             layer.reset_noise(generator)
+
+    @torch.no_grad()
+    def resample(self, generator: torch.Generator | None = None) -> None:
+        """What acting draws afresh each step: the noisy layers' noise (when on) and IQN's acting taus."""
+        if self.noise_on:
+            self.reset_noise(generator)
+        if self.tau_embedding is not None:
+            self.acting_taus.copy_(self.value.draw_taus(1, len(self.acting_taus), generator)[0])
+
+    @property
+    def stochastic(self) -> bool:
+        """Whether acting draws randomness of the network's own (noise in use, or IQN's taus)."""
+        return self.noise_on or self.tau_embedding is not None
 
     @property
     def noise_on(self) -> bool:
@@ -201,7 +277,8 @@ def build_network(config: Any, num_actions: int, device: torch.device | str = "c
     """The network a run of `config` trains, plays and exports: the only place one is built."""
     device = torch.device(device)
     network = QNetwork(num_actions, config.history_frames, bf16=use_bf16(config.precision, device),
-                       dueling=config.dueling, noisy_sigma0=config.noisy_sigma0 if config.noisy else None)
+                       dueling=config.dueling, noisy_sigma0=config.noisy_sigma0 if config.noisy else None,
+                       value=make_value(config))
     network.eval_noise = config.noisy_eval == "noise"
     return network.to(device)
 

@@ -53,8 +53,10 @@ def training_epsilon(config: Config, steps: int) -> float:
 
 def priority_beta(config: Config, steps: int) -> float:
     """Prioritized replay's importance-weight exponent after `steps` agent steps (Schaul et al. 2016):
-    `priority_beta_start` when learning starts, rising linearly to 1 over `priority_beta_anneal_steps`
-    agent steps (0: over the rest of training, the paper's "end of learning")."""
+    `priority_beta_start` when learning starts, moving linearly to `priority_beta_end` (1 in the
+    paper) over `priority_beta_anneal_steps` agent steps (0: over the rest of training, the paper's
+    "end of learning")."""
     span = config.priority_beta_anneal_steps or max(
         1, -(-config.total_frames // config.action_repeat_frames) - config.replay_start_steps)
-    return linear_epsilon(steps - config.replay_start_steps, config.priority_beta_start, 1.0, span)
+    return linear_epsilon(steps - config.replay_start_steps, config.priority_beta_start, config.priority_beta_end,
+                          span)
