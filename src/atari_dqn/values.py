@@ -71,11 +71,13 @@ class CategoricalValue(ValueHead):
         self.outputs = atoms
         self.v_min, self.v_max = float(v_min), float(v_max)
         self.delta = (self.v_max - self.v_min) / (atoms - 1)
-        self.support = torch.linspace(self.v_min, self.v_max, atoms)
+        self._exact_support = torch.linspace(self.v_min, self.v_max, atoms, dtype=torch.float64)
+        self.support = self._exact_support.float()
 
     def _support(self, like: torch.Tensor) -> torch.Tensor:
-        if self.support.device != like.device:
-            self.support = self.support.to(like.device)
+        """The atoms z_i on `like`'s device, in its dtype."""
+        if self.support.device != like.device or self.support.dtype != like.dtype:
+            self.support = self._exact_support.to(device=like.device, dtype=like.dtype)
         return self.support
 
     def q(self, out: torch.Tensor) -> torch.Tensor:
@@ -89,8 +91,8 @@ class CategoricalValue(ValueHead):
         (B, atoms) moved to r + discount * z, clipped to [v_min, v_max], each atom's mass split
         between its two nearest atoms in proportion to their closeness."""
         atoms = self.outputs
-        moved = (returns[:, None] + discounts[:, None] * self._support(probs)).clamp(self.v_min, self.v_max)
-        position = ((moved - self.v_min) / self.delta).clamp(0, atoms - 1)
+        moved = returns[:, None] + discounts[:, None] * self._support(probs)
+        position = ((moved - self.v_min) / self.delta).clamp(0, atoms - 1)  # clipped to [v_min, v_max]
         lower = position.floor().clamp(max=atoms - 2)  # so that lower + 1 is an atom; v_max lands on it fully
         upper_share = position - lower
         lower = lower.long()
