@@ -150,3 +150,15 @@ def test_report_epsilon_decays_geometrically_over_the_same_span():
     assert training_epsilon(c, 49_999) == 1.0
     assert training_epsilon(c, 50_000 + 500_000) == pytest.approx(math.sqrt(0.1), rel=1e-12)
     assert training_epsilon(c, 1_050_000) == 0.1
+
+
+def test_priority_beta_rises_from_its_start_to_its_end_over_the_anneal_steps():
+    from atari_dqn.schedules import priority_beta
+
+    config = make_config("prioritized", {"replay_start_steps": 1_000, "priority_beta_anneal_steps": 4_000})
+    assert [priority_beta(config, s) for s in (0, 1_000, 3_000, 5_000, 9_000)] == pytest.approx([0.4, 0.4, 0.7, 1, 1])
+    # 0: until the end of training (total_frames / 4 agent steps)
+    whole = config.replace(priority_beta_anneal_steps=0, total_frames=4 * 11_000)
+    assert priority_beta(whole, 6_000) == pytest.approx(0.7)
+    fixed = make_config("dopamine-rainbow")  # Dopamine's fixed 0.5
+    assert {priority_beta(fixed, s) for s in (0, 10**6, 10**8)} == {0.5}

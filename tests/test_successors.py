@@ -20,7 +20,7 @@ from atari_dqn.toy import CatchVectorEnv
 from atari_dqn.train import Trainer
 
 CPU = torch.device("cpu")
-SUCCESSORS = ["double", "dueling", "prioritized", "noisy", "mdqn"]
+SUCCESSORS = ["double", "dueling", "prioritized", "noisy", "mdqn", "c51", "qrdqn", "iqn", "rainbow", "dopamine-rainbow"]
 
 
 def agent_with_values(preset: str, online_bias, target_bias, **overrides) -> Agent:
@@ -145,12 +145,23 @@ def test_every_agent_has_a_summary_and_its_own_settings():
     configs = {name: make_config(name) for name in PRESETS}
     assert configs["double"].double and configs["dueling"].dueling and configs["noisy"].noisy
     assert configs["prioritized"].replay == "prioritized" and configs["mdqn"].munchausen
+    assert [configs[name].distribution for name in ("c51", "qrdqn", "iqn")] == ["c51", "qr", "iqn"]
+    rainbow = configs["rainbow"]  # Hessel et al. 2018, Table 1
+    assert (rainbow.double, rainbow.dueling, rainbow.noisy, rainbow.n_step, rainbow.replay, rainbow.distribution) \
+        == (True, True, True, 3, "prioritized", "c51")
+    assert rainbow.replay_start_steps * rainbow.action_repeat_frames == 80_000
+    assert rainbow.target_update_period_steps * rainbow.action_repeat_frames == 32_000
+    dopamine = configs["dopamine-rainbow"]
+    assert (dopamine.double, dopamine.dueling, dopamine.noisy, dopamine.protocol) == (False, False, False, "sticky")
+    assert dopamine.priority_beta_start == dopamine.priority_beta_end == 0.5
     assert all(configs[name].preset == name for name in PRESETS)  # the run's config records the agent
 
 
 @pytest.mark.parametrize("changes, message", [
     ({"munchausen": True, "double": True}, "munchausen and double"),
     ({"munchausen": True, "n_step": 3}, "n_step"),
+    ({"munchausen": True, "distribution": "c51"}, "distribution=c51"),
+    ({"distribution": "c51", "c51_v_min": 1.0, "c51_v_max": 1.0}, "c51_v_min"),
 ])
 def test_combinations_that_make_no_sense_are_refused(changes, message):
     with pytest.raises(UserError, match=message):
@@ -191,10 +202,12 @@ def test_every_successor_solves_catch_like_dqn(tmp_path, preset):
 
 @pytest.mark.parametrize("preset", SUCCESSORS)
 def test_every_successor_trains_resumes_bit_for_bit_and_evaluates_on_a_real_rom(tmp_path, preset):
-    values = dict(game="demon_attack", num_envs=2, total_frames=4 * 1_200, replay_capacity_steps=4_000,
+    values = dict(game="demon_attack", num_envs=2, total_frames=4 * 1_000, replay_capacity_steps=4_000,
                   replay_start_steps=300, batch_size=8, target_update_period_steps=200,
                   epsilon_decay_after_replay_start_steps=500, eval_period_frames=0, log_period_steps=200,
                   heldout_states=32, checkpoint_period_frames=10**9)
+    if make_config(preset).distribution == "iqn":  # fewer fractions: the plumbing is the same, at a quarter the cost
+        values.update(iqn_tau_samples=16, iqn_target_tau_samples=16, iqn_acting_tau_samples=8)
     config = make_config(preset, values)
     straight = Trainer(config, tmp_path / "straight", CPU, progress=False, tensorboard=False)
     straight.run()

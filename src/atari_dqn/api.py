@@ -177,8 +177,8 @@ class Policy:
     @torch.no_grad()
     def features_and_q_values(self, observations: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The last hidden layer (K, 512) and Q(s, a) (K, num_actions) of a batch of observations."""
-        features = self.network.features(torch.as_tensor(observations, device=self.device))
-        return features.float().cpu().numpy(), self.network.head.values(features).float().cpu().numpy()
+        features, q = self.network.features_and_q(torch.as_tensor(observations, device=self.device))
+        return features.float().cpu().numpy(), q.float().cpu().numpy()
 
     def act(self, observations: np.ndarray, epsilon: float = 0.0, rng: np.random.Generator | None = None
             ) -> np.ndarray:
@@ -213,8 +213,10 @@ def load_policy(path: str | Path, device: str | torch.device = "auto") -> Policy
 
 
 def describe_network(config: Config) -> str:
-    """`Nature Q-network`, `dueling noisy Q-network`, ...: what build_network makes of `config`."""
+    """`Nature Q-network`, `dueling noisy C51 Q-network`, ...: what build_network makes of `config`."""
     kinds = [name for name, on in (("dueling", config.dueling), ("noisy", config.noisy)) if on]
+    if config.distribution != "none":
+        kinds.append(config.distribution.upper())
     return f"{' '.join(kinds) or 'Nature'} Q-network"
 
 

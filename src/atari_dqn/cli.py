@@ -87,6 +87,7 @@ DEVICE_HELP = "where the networks run: cpu, cuda, or auto (a CUDA GPU when there
 
 def build_parser() -> argparse.ArgumentParser:
     from atari_dqn import __version__
+    from atari_dqn.config import PRESETS
 
     parser = _Parser(prog="atari-dqn", description="Nature DQN and its successors on Atari 2600 games.")
     parser.add_argument("--version", action="version", version=f"atari-dqn {__version__}")
@@ -98,8 +99,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--game", help="any ALE game, e.g. DemonAttack, pong, ALE/Breakout-v5 (default DemonAttack)")
     p.add_argument("--agent", "--preset", dest="preset", metavar="AGENT",
                    help="the settings to start from: nature (Mnih et al. 2015, the default); report (the student "
-                        "report 'Playing ATARI with Reinforcement Learning' on DemonAttack); double, dueling, "
-                        "prioritized, noisy or mdqn ('atari-dqn agents' says what each is)")
+                        "report 'Playing ATARI with Reinforcement Learning' on DemonAttack); "
+                        f"{', '.join(name for name in PRESETS if name not in ('nature', 'report'))} "
+                        "('atari-dqn agents' says what each is)")
     p.add_argument("--frames", type=_frame_count,
                    help="training length in emulator frames, e.g. 10M (default: the paper's 200M)")
     p.add_argument("--seed", type=_seed, help="seed of every random number generator of the run (default 0)")
