@@ -126,6 +126,7 @@ UNITLESS_INTS = {
     "c51_atoms", "qr_quantiles",  # points of a return distribution
     "iqn_tau_samples", "iqn_target_tau_samples", "iqn_acting_tau_samples",  # fractions tau per state
     "iqn_embedding_dim",  # cosine features
+    "hidden_units",  # units of a layer
     "heldout_states",  # states
     "keep_checkpoints",  # checkpoints
 }

@@ -20,6 +20,9 @@ def test_protocols_are_the_published_ones():
     assert (nature.repeat_action_probability, nature.life_loss_terminal, nature.eval_max_episode_frames) == (
         0.0, True, 18_000)
     assert (sticky.repeat_action_probability, sticky.life_loss_terminal) == (0.25, False)
+    atari100k = PROTOCOLS["atari100k"]  # ../shared/reference/atari100k.md, section 1
+    assert (atari100k.repeat_action_probability, atari100k.life_loss_terminal, atari100k.eval_max_episode_frames) \
+        == (0.0, True, 108_000)
 
 
 def test_atari_env_shapes_raw_rewards_and_lives():
@@ -77,6 +80,7 @@ def test_same_seed_same_frames():
 @pytest.mark.parametrize("protocol, evaluation, cap, sticky", [
     ("nature", False, 108_000, 0.0), ("nature", True, 18_000, 0.0),
     ("sticky", False, 108_000, 0.25), ("sticky", True, 108_000, 0.25),
+    ("atari100k", False, 108_000, 0.0), ("atari100k", True, 108_000, 0.0),
 ])
 def test_make_env_applies_the_protocol_and_its_episode_cap(monkeypatch, protocol, evaluation, cap, sticky):
     seen = {}

@@ -317,6 +317,21 @@ def test_build_network_makes_the_configured_head(agent, dueling, noisy):
     assert net.features(_frames()).shape == (B, 1024 if dueling else 512)
 
 
+def test_the_data_efficient_network_of_der():
+    """van Hasselt et al. 2019 via Kaixhin/Rainbow: conv 32 5x5 s5 (84 -> 16), conv 64 5x5 s5 (16 -> 3),
+    576 features, dueling streams of 256 units."""
+    network = build_network(make_config("der"), 6)
+    convs = [m for m in network.torso.modules() if isinstance(m, nn.Conv2d)]
+    assert [(c.in_channels, c.out_channels, c.kernel_size, c.stride) for c in convs] == [
+        (4, 32, (5, 5), (5, 5)), (32, 64, (5, 5), (5, 5))]
+    assert network.torso.out_features == 64 * 3 * 3 == 576
+    head = network.head
+    assert isinstance(head, DuelingHead) and head.hidden_features == 2 * 256
+    assert head.advantage_out.out_features == 6 * 51 and head.value_out.out_features == 51
+    assert all(isinstance(layer, NoisyLinear) for layer in (head.value_out, head.advantage_out))
+    assert network(torch.zeros(2, 4, 84, 84, dtype=torch.uint8)).shape == (2, 6)
+
+
 def test_weights_saved_before_the_head_owned_the_hidden_layer_still_load():
     """atari-dqn 0.1 and 0.2 named the 512-unit layer torso.fc.0 and the output head.linear."""
     net = QNetwork(6)

@@ -20,7 +20,8 @@ from atari_dqn.toy import CatchVectorEnv
 from atari_dqn.train import Trainer
 
 CPU = torch.device("cpu")
-SUCCESSORS = ["double", "dueling", "prioritized", "noisy", "mdqn", "c51", "qrdqn", "iqn", "rainbow", "dopamine-rainbow"]
+SUCCESSORS = ["double", "dueling", "prioritized", "noisy", "mdqn", "c51", "qrdqn", "iqn", "rainbow", "dopamine-rainbow",
+              "der"]
 
 
 def agent_with_values(preset: str, online_bias, target_bias, **overrides) -> Agent:
@@ -261,3 +262,18 @@ def test_the_loop_wires_n_step_and_writes_each_minibatch_s_new_priorities(tmp_pa
     assert len(still_valid) > 50
     assert (leaves[still_valid] != 1.0).mean() > 0.9  # written from the losses, no longer the entry priority
     assert sampler.max_priority != 1.0
+
+
+def test_der_follows_the_data_efficient_rainbow_paper_on_the_atari100k_protocol():
+    """../shared/reference/atari100k.md, section 2, left column (the paper via Kaixhin/Rainbow)."""
+    der = make_config("der")
+    assert der.total_frames // der.action_repeat_frames == 100_000 and der.protocol == "atari100k"
+    assert (der.n_step, der.update_period_steps, der.period_updates, der.replay_start_steps) == (20, 1, 1, 1_600)
+    assert der.target_update_period_updates == 2_000 and der.batch_size == 32 and der.num_envs == 1
+    assert (der.optimizer, der.learning_rate, der.adam_epsilon, der.max_grad_norm) == ("adam", 1e-4, 1.5e-4, 10.0)
+    assert (der.priority_alpha, der.priority_beta_start, der.priority_beta_end) == (0.5, 0.4, 1.0)
+    assert (der.noisy, der.noisy_sigma0, der.dueling, der.double, der.distribution) == (True, 0.1, True, True, "c51")
+    assert (der.torso, der.hidden_units, der.replay_capacity_steps) == ("data-efficient", 256, 100_000)
+    # the benchmark's evaluation: 100 episodes, greedy, on the mean weights
+    assert (der.eval_episodes, der.eval_epsilon, der.noisy_eval) == (100, 0.0, "mean")
+    assert der.warnings() == []

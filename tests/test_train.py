@@ -74,6 +74,20 @@ def test_one_update_per_four_agent_steps_whatever_k(tmp_path, cpu, num_envs):
     assert syncs == list(range(50, result.updates + 1, 50))
 
 
+def test_period_updates_makes_several_updates_per_period(tmp_path, cpu):
+    """A replay ratio above one update per agent step (SPR's two, say): period 1, 2 updates each."""
+    config = catch_config(steps=600, num_envs=2, batch_size=4, replay_start_steps=100, update_period_steps=1,
+                          period_updates=2, target_update_period_steps=100)
+    assert config.target_update_period_updates == 200  # 100 agent steps at 2 updates per step
+    trainer = Trainer(config, tmp_path, cpu, progress=False, tensorboard=False)
+    syncs = []
+    original = trainer.agent.sync_target
+    trainer.agent.sync_target = lambda: (syncs.append(trainer.counters.updates), original())[1]
+    result = trainer.run()
+    assert result.updates == 2 * (result.steps - 100)
+    assert syncs == list(range(200, result.updates + 1, 200))
+
+
 def test_run_directory_holds_config_metrics_checkpoint_and_model(tmp_path, cpu):
     config = catch_config(steps=1_500, batch_size=8, replay_start_steps=200, log_period_steps=500,
                           checkpoint_period_frames=2_000)

@@ -2,7 +2,8 @@
 
 All rates are measured in one process, one after another, so their ratios are meaningful even on
 a shared, noisy machine. `loop_efficiency` compares the full loop with what its parts predict at
-the paper's replay ratio: 1 / (1/env_steps_per_s + 1/(update_period_steps * updates_per_s)).
+the agent's replay ratio: 1 / (1/env_steps_per_s + 1/(steps_per_update * updates_per_s)), with
+steps_per_update = update_period_steps / period_updates (4 for Nature DQN, 1 for DER).
 """
 
 from __future__ import annotations
@@ -82,6 +83,7 @@ def run_bench(game: str, *, device: torch.device, num_envs: int | None = None, s
         "agent": preset, "game": game, "num_envs": k, "device": str(device), "torch": torch.__version__,
         "torch_threads": torch.get_num_threads(), "cpu_count": os.cpu_count(), "machine": platform.machine(),
         "batch_size": BENCH_BATCH, "update_period_steps": config.update_period_steps,
+        "period_updates": config.period_updates,
     }
 
     # The vector env alone, random actions.
@@ -139,7 +141,8 @@ def run_bench(game: str, *, device: torch.device, num_envs: int | None = None, s
         trainer.env.close()
         trainer.metrics.close()
 
-    predicted = 1.0 / (1.0 / report["env_steps_per_s"] + 1.0 / (config.update_period_steps * report["updates_per_s"]))
+    steps_per_update = config.update_period_steps / config.period_updates
+    predicted = 1.0 / (1.0 / report["env_steps_per_s"] + 1.0 / (steps_per_update * report["updates_per_s"]))
     report["predicted_train_steps_per_s"] = predicted
     report["loop_efficiency"] = report["train_steps_per_s"] / predicted
     report["train_frames_per_s"] = report["train_steps_per_s"] * config.action_repeat_frames

@@ -87,7 +87,7 @@ DEVICE_HELP = "where the networks run: cpu, cuda, or auto (a CUDA GPU when there
 
 def build_parser() -> argparse.ArgumentParser:
     from atari_dqn import __version__
-    from atari_dqn.config import PRESETS
+    from atari_dqn.config import FIELDS, PRESETS
 
     parser = _Parser(prog="atari-dqn", description="Nature DQN and its successors on Atari 2600 games.")
     parser.add_argument("--version", action="version", version=f"atari-dqn {__version__}")
@@ -119,7 +119,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("run", type=Path, help="a run directory, one checkpoint folder, or a model file (.safetensors)")
     p.add_argument("--episodes", type=_positive_count, help="default: the run's preset (nature 30, report 10)")
     p.add_argument("--epsilon", type=_probability, help="default: the run's preset (nature 0.05, report 0.01)")
-    p.add_argument("--protocol", choices=("nature", "sticky"), help="default: the protocol the run trained under")
+    p.add_argument("--protocol", choices=FIELDS["protocol"].metadata["choices"],
+                   help="default: the protocol the run trained under")
     p.add_argument("--seed", type=_seed, default=0,
                    help="seed of the evaluation episodes (default 0); the same seed plays the same episodes")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help=DEVICE_HELP)
@@ -143,7 +144,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=_positive_count, default=1,
                    help="evaluation episodes to play and record (default 1; the value trace and video show the first)")
     p.add_argument("--epsilon", type=_probability, help="default: the run's preset (nature 0.05, report 0.01)")
-    p.add_argument("--protocol", choices=("nature", "sticky"), help="default: the protocol the run trained under")
+    p.add_argument("--protocol", choices=FIELDS["protocol"].metadata["choices"],
+                   help="default: the protocol the run trained under")
     p.add_argument("--seed", type=_seed, default=0, help="seed of the episodes (default 0)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help=DEVICE_HELP)
     p.add_argument("--no-video", action="store_true", help="skip the mp4 of the first episode")

@@ -34,10 +34,11 @@ class Config:
 
     # What to play, and under which rules.
     game: str = _f("demon_attack", "ALE ROM id (any spelling is normalized by games.normalize_game)")
-    protocol: str = _f("nature", "training/evaluation protocol (see envs.PROTOCOLS)", choices=("nature", "sticky"))
+    protocol: str = _f("nature", "training/evaluation protocol (see envs.PROTOCOLS)",
+                       choices=("nature", "sticky", "atari100k"))
     preset: str = _f("nature", "the agent (preset) these settings started from: --agent picks it",
                      choices=("nature", "report", "double", "dueling", "prioritized", "noisy", "mdqn",
-                              "c51", "qrdqn", "iqn", "rainbow", "dopamine-rainbow"))
+                              "c51", "qrdqn", "iqn", "rainbow", "dopamine-rainbow", "der"))
     seed: int = _f(0, "seed of every random number generator of the run", min=0, max=2**31 - 1)
     num_envs: int = _f(4, "K, environments stepped together (one replay stream each)", min=1, max=256)
     total_frames: int = _f(200_000_000, "training length in emulator frames (Nature: 50M agent steps = 200M frames)",
@@ -58,7 +59,10 @@ class Config:
 
     # Learning.
     gamma: float = _f(0.99, "discount factor", min=0.0, max=1.0)
-    update_period_steps: int = _f(4, "one gradient update per this many agent steps, summed over all K envs", min=1)
+    update_period_steps: int = _f(4, "gradient updates are made every this many agent steps, summed over all K envs",
+                                  min=1)
+    period_updates: int = _f(1, "gradient updates made each update period (Nature: 1; more for a replay ratio above "
+                             "one update per agent step)", min=1, max=256)
     target_update_period_steps: int = _f(10_000, "target network copied every this many agent steps", min=1)
     optimizer: str = _f("rmsprop", "rmsprop (DeepMind's centered form, or plain: rmsprop_centered) or adam",
                         choices=("rmsprop", "adam"))
@@ -69,6 +73,9 @@ class Config:
     rmsprop_centered: bool = _f(True, "subtract the squared mean gradient (DeepMind's RMSProp) or not (plain RMSProp)")
     adam_epsilon: float = _f(0.01 / 32, "Adam's epsilon (added to the root of the squared-gradient average)",
                              min=0.0, max=1.0)
+    torso: str = _f("nature", "the convolutions: Nature's three (3,136 features) or the data-efficient two of "
+                    "van Hasselt et al. 2019 (5x5 stride 5, 576 features)", choices=("nature", "data-efficient"))
+    hidden_units: int = _f(512, "units of the head's hidden layer (of each stream, dueling)", min=1, max=65_536)
     max_grad_norm: float = _f(0.0, "clip the gradient to this global L2 norm before each step (0: no clipping)", min=0.0)
     loss_reduction: str = _f("sum", "the minibatch's loss: summed (DeepMind's DQN code) or averaged (the Adam "
                              "agents' papers, whose Adam epsilon assumes it)", choices=("sum", "mean"))
@@ -175,7 +182,7 @@ class Config:
     @property
     def target_update_period_updates(self) -> int:
         """The target period converted to gradient updates (10,000 agent steps = 2,500 updates)."""
-        return max(1, self.target_update_period_steps // self.update_period_steps)
+        return max(1, self.target_update_period_steps * self.period_updates // self.update_period_steps)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -250,6 +257,16 @@ PRESETS: dict[str, dict[str, Any]] = {
                          "c51_atoms": 51, "c51_v_min": -10.0, "c51_v_max": 10.0, **_ADAM(0.0000625, 1.5e-4),
                          "replay_start_steps": 20_000, "target_update_period_steps": 8_000, "epsilon_end": 0.01,
                          "epsilon_decay_after_replay_start_steps": 250_000, "eval_epsilon": 0.001},
+    # van Hasselt et al. 2019, Data-Efficient Rainbow, as Kaixhin/Rainbow runs it (the paper's
+    # settings; ../shared/reference/atari100k.md): one env, one update per agent step, 20-step
+    # returns, the small network, on the Atari 100k protocol, evaluated greedily on the mean weights.
+    "der": {"protocol": "atari100k", "total_frames": 400_000, "num_envs": 1, "double": True, "dueling": True,
+            "noisy": True, "noisy_sigma0": 0.1, "noisy_eval": "mean", "distribution": "c51", "c51_atoms": 51,
+            "c51_v_min": -10.0, "c51_v_max": 10.0, "n_step": 20, "replay": "prioritized", "priority_alpha": 0.5,
+            "priority_beta_start": 0.4, "replay_capacity_steps": 100_000, "replay_start_steps": 1_600,
+            "update_period_steps": 1, "target_update_period_steps": 2_000, **_ADAM(0.0001, 1.5e-4),
+            "max_grad_norm": 10.0, "torso": "data-efficient", "hidden_units": 256, "epsilon_start": 0.0,
+            "epsilon_end": 0.0, "eval_epsilon": 0.0, "eval_episodes": 100, "checkpoint_period_frames": 100_000},
 }
 
 # One line per agent for `atari-dqn agents`: its paper and what differs from `nature`.
@@ -274,6 +291,8 @@ AGENT_SUMMARIES: dict[str, str] = {
                "learning after 80K frames, target every 32K frames",
     "dopamine-rainbow": "Dopamine's Rainbow: 3-step, prioritized, C51 only, Adam lr 6.25e-5, epsilon 0.01 "
                         "over 1M frames, sticky actions",
+    "der": "van Hasselt et al. 2019, Data-Efficient Rainbow for Atari 100k: one update per agent step, 20-step "
+           "returns, a small network, 400K frames, 100 greedy evaluation episodes",
 }
 
 FIELDS: dict[str, dataclasses.Field] = {f.name: f for f in dataclasses.fields(Config)}

@@ -51,6 +51,10 @@ PROTOCOLS: dict[str, EvalProtocol] = {
         "sticky", 0.25, False, 108_000,
         "Machado et al. 2018: sticky actions 0.25, no life-loss signal, episodes capped at "
         "108,000 frames (30 minutes)"),
+    "atari100k": EvalProtocol(
+        "atari100k", 0.0, True, 108_000,
+        "Kaiser et al. 2019, as Dopamine's atari_100k runs it: deterministic emulator, up to 30 no-ops, a lost "
+        "life is a terminal for learning, episodes capped at 108,000 frames (30 minutes)"),
 }
 
 

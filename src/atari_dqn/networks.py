@@ -1,7 +1,9 @@
 """The Nature CNN torso, the value heads, and `build_network`, the one place a network is built.
 
-A Q-network is a torso (the three convolutions: pixels to 3,136 features) followed by a head
-(the 512-unit hidden layer and the output). The head is what the successors change:
+A Q-network is a torso (the three convolutions: pixels to 3,136 features; or the two of the
+data-efficient network, van Hasselt et al. 2019: 576 features) followed by a head (the 512-unit
+hidden layer, 256 for the data-efficient agent, and the output). The head is what the successors
+change:
 
 - `plain`: fc 512, ReLU, linear to one value per action (Mnih et al. 2015);
 - `dueling`: a value stream and an advantage stream of 512 units each, combined as
@@ -37,23 +39,42 @@ from atari_dqn.values import ScalarValue, make_value
 HIDDEN_UNITS = 512
 
 
-class NatureTorso(nn.Module):
-    """conv 32x8x8 s4, conv 64x4x4 s2, conv 64x3x3 s1, ReLU after each (Mnih et al. 2015)."""
+class ConvTorso(nn.Module):
+    """Convolutions with a ReLU after each, flattened: uint8 frames (B, history, 84, 84) in [0, 255]
+    to features (B, out_features)."""
 
-    def __init__(self, history_frames: int = 4, frame_shape: tuple[int, int] = (84, 84)) -> None:
+    def __init__(self, layers: list[tuple[int, int, int]], history_frames: int = 4,
+                 frame_shape: tuple[int, int] = (84, 84)) -> None:
         super().__init__()
-        self.convs = nn.Sequential(
-            nn.Conv2d(history_frames, 32, kernel_size=8, stride=4), nn.ReLU(),
-            nn.Conv2d(32, 64, kernel_size=4, stride=2), nn.ReLU(),
-            nn.Conv2d(64, 64, kernel_size=3, stride=1), nn.ReLU(),
-            nn.Flatten(),
-        )
+        modules: list[nn.Module] = []
+        channels = history_frames
+        for out_channels, kernel, stride in layers:
+            modules += [nn.Conv2d(channels, out_channels, kernel_size=kernel, stride=stride), nn.ReLU()]
+            channels = out_channels
+        self.convs = nn.Sequential(*modules, nn.Flatten())
         with torch.no_grad():
             self.out_features = self.convs(torch.zeros(1, history_frames, *frame_shape)).shape[1]
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
-        """uint8 frames (B, history, 84, 84) in [0, 255] to features (B, 3136)."""
         return self.convs(frames.float() / 255.0)
+
+
+class NatureTorso(ConvTorso):
+    """conv 32x8x8 s4, conv 64x4x4 s2, conv 64x3x3 s1 (Mnih et al. 2015): 3,136 features from 84x84."""
+
+    def __init__(self, history_frames: int = 4, frame_shape: tuple[int, int] = (84, 84)) -> None:
+        super().__init__([(32, 8, 4), (64, 4, 2), (64, 3, 1)], history_frames, frame_shape)
+
+
+class DataEfficientTorso(ConvTorso):
+    """conv 32x5x5 s5, conv 64x5x5 s5: 576 features from 84x84 (van Hasselt et al. 2019, the network
+    that Kaixhin/Rainbow's `data-efficient` architecture builds for DER)."""
+
+    def __init__(self, history_frames: int = 4, frame_shape: tuple[int, int] = (84, 84)) -> None:
+        super().__init__([(32, 5, 5), (64, 5, 5)], history_frames, frame_shape)
+
+
+TORSOS = {"nature": NatureTorso, "data-efficient": DataEfficientTorso}
 
 
 class NoisyLinear(nn.Module):
@@ -105,11 +126,11 @@ class PlainHead(nn.Module):
     """fc 512 + ReLU (`hidden`), then a linear layer to M values per action (`values`: B, A * M)."""
 
     def __init__(self, in_features: int, num_actions: int, noisy_sigma0: float | None = None,
-                 outputs_per_action: int = 1) -> None:
+                 outputs_per_action: int = 1, hidden_units: int = HIDDEN_UNITS) -> None:
         super().__init__()
-        self.hidden_layer = nn.Sequential(_linear(in_features, HIDDEN_UNITS, noisy_sigma0), nn.ReLU())
-        self.out = _linear(HIDDEN_UNITS, num_actions * outputs_per_action, noisy_sigma0)
-        self.hidden_features = HIDDEN_UNITS
+        self.hidden_layer = nn.Sequential(_linear(in_features, hidden_units, noisy_sigma0), nn.ReLU())
+        self.out = _linear(hidden_units, num_actions * outputs_per_action, noisy_sigma0)
+        self.hidden_features = hidden_units
 
     def hidden(self, features: torch.Tensor) -> torch.Tensor:
         return self.hidden_layer(features)
@@ -127,14 +148,14 @@ class DuelingHead(nn.Module):
     """
 
     def __init__(self, in_features: int, num_actions: int, noisy_sigma0: float | None = None,
-                 outputs_per_action: int = 1) -> None:
+                 outputs_per_action: int = 1, hidden_units: int = HIDDEN_UNITS) -> None:
         super().__init__()
-        self.num_actions, self.outputs_per_action = num_actions, outputs_per_action
-        self.value_hidden = nn.Sequential(_linear(in_features, HIDDEN_UNITS, noisy_sigma0), nn.ReLU())
-        self.advantage_hidden = nn.Sequential(_linear(in_features, HIDDEN_UNITS, noisy_sigma0), nn.ReLU())
-        self.value_out = _linear(HIDDEN_UNITS, outputs_per_action, noisy_sigma0)
-        self.advantage_out = _linear(HIDDEN_UNITS, num_actions * outputs_per_action, noisy_sigma0)
-        self.hidden_features = 2 * HIDDEN_UNITS
+        self.num_actions, self.outputs_per_action, self.units = num_actions, outputs_per_action, hidden_units
+        self.value_hidden = nn.Sequential(_linear(in_features, hidden_units, noisy_sigma0), nn.ReLU())
+        self.advantage_hidden = nn.Sequential(_linear(in_features, hidden_units, noisy_sigma0), nn.ReLU())
+        self.value_out = _linear(hidden_units, outputs_per_action, noisy_sigma0)
+        self.advantage_out = _linear(hidden_units, num_actions * outputs_per_action, noisy_sigma0)
+        self.hidden_features = 2 * hidden_units
 
     def hidden(self, features: torch.Tensor) -> torch.Tensor:
         if features.requires_grad:
@@ -143,8 +164,8 @@ class DuelingHead(nn.Module):
 
     def values(self, hidden: torch.Tensor) -> torch.Tensor:
         rows, m = len(hidden), self.outputs_per_action
-        value = self.value_out(hidden[:, :HIDDEN_UNITS]).view(rows, 1, m)
-        advantage = self.advantage_out(hidden[:, HIDDEN_UNITS:]).view(rows, self.num_actions, m)
+        value = self.value_out(hidden[:, :self.units]).view(rows, 1, m)
+        advantage = self.advantage_out(hidden[:, self.units:]).view(rows, self.num_actions, m)
         return (value + advantage - advantage.mean(dim=1, keepdim=True)).view(rows, -1)
 
 
@@ -175,12 +196,13 @@ class QNetwork(nn.Module):
 
     def __init__(self, num_actions: int, history_frames: int = 4,
                  frame_shape: tuple[int, int] = (84, 84), *, bf16: bool = False, dueling: bool = False,
-                 noisy_sigma0: float | None = None, value: Any = None) -> None:
+                 noisy_sigma0: float | None = None, value: Any = None, torso: str = "nature",
+                 hidden_units: int = HIDDEN_UNITS) -> None:
         super().__init__()
         self.num_actions = num_actions
         self.bf16 = bf16
         self.value = ScalarValue() if value is None else value
-        self.torso = NatureTorso(history_frames, frame_shape)
+        self.torso = TORSOS[torso](history_frames, frame_shape)
         self.tau_embedding: TauEmbedding | None = None
         if self.value.embedding_dim:  # IQN
             self.tau_embedding = TauEmbedding(self.value.embedding_dim, self.torso.out_features)
@@ -188,7 +210,7 @@ class QNetwork(nn.Module):
             self.register_buffer("acting_taus", (torch.arange(acting, dtype=torch.float32) + 0.5) / acting,
                                  persistent=False)
         self.head = HEADS["dueling" if dueling else "plain"](self.torso.out_features, num_actions, noisy_sigma0,
-                                                             self.value.outputs)
+                                                             self.value.outputs, hidden_units)
         self.noisy_layers = [m for m in self.modules() if isinstance(m, NoisyLinear)]
         self.eval_noise = True  # noisy layers keep their noise in eval mode (build_network: config.noisy_eval)
         if bf16:
@@ -278,7 +300,7 @@ def build_network(config: Any, num_actions: int, device: torch.device | str = "c
     device = torch.device(device)
     network = QNetwork(num_actions, config.history_frames, bf16=use_bf16(config.precision, device),
                        dueling=config.dueling, noisy_sigma0=config.noisy_sigma0 if config.noisy else None,
-                       value=make_value(config))
+                       value=make_value(config), torso=config.torso, hidden_units=config.hidden_units)
     network.eval_noise = config.noisy_eval == "noise"
     return network.to(device)
 

@@ -42,7 +42,8 @@ _T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 
          2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048,
          2.045, 2.042)
 # Which of Dopamine's agents a preset's agent is, for the orientation curve.
-DOPAMINE_AGENT = {"nature": "DQN", "report": "DQN"}
+DOPAMINE_AGENT = {"nature": "DQN", "report": "DQN", "c51": "C51", "qrdqn": "QR-DQN", "iqn": "IQN",
+                  "rainbow": "Rainbow", "dopamine-rainbow": "Rainbow"}
 DOPAMINE_LABEL = "Dopamine {agent} (sticky actions 0.25, training returns, {seeds} seeds)"
 COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink", "tab:olive")
 

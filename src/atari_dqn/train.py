@@ -2,7 +2,7 @@
 
 Each iteration steps all K envs once (K agent steps), stores the transitions, starts new
 episodes where one ended (seeded, so each episode can be replayed), then runs however many
-updates are due so that there is one update per
+updates are due so that there are `period_updates` updates (1 for Nature DQN) per
 `update_period_steps` agent steps in total, whatever K is. No algorithm lives here.
 """
 
@@ -249,7 +249,8 @@ class Trainer:
                 if n.steps >= n.learn_start_steps:
                     if self.heldout is None:
                         self.heldout = replay.sample(c.heldout_states).states
-                    due = n.learn_start_updates + (n.steps - n.learn_start_steps) // c.update_period_steps
+                    periods = (n.steps - n.learn_start_steps) // c.update_period_steps
+                    due = n.learn_start_updates + periods * c.period_updates
                     while n.updates < due:
                         batch = replay.sample(c.batch_size, beta=priority_beta(c, n.steps) if prioritized else 1.0)
                         loss, mean_q, priorities = agent.learn(batch)
@@ -354,7 +355,7 @@ class Trainer:
             agent.act(observations, 0.0)
         act_s = (time.perf_counter() - start) / updates
         frames_per_vector_step = k * c.action_repeat_frames
-        return (act_s + update_s * k / c.update_period_steps) / frames_per_vector_step
+        return (act_s + update_s * k * c.period_updates / c.update_period_steps) / frames_per_vector_step
     def _next_multiple(self, period: int) -> int:
         return 0 if period == 0 else (self.frames // period + 1) * period
 
