@@ -81,3 +81,20 @@ def test_comparison_lines_for_unknown_game():
     lines = comparison_lines(10.0, "adventure")
     assert len(lines) == 1
     assert "no reference scores" in lines[0] and "adventure" in lines[0]
+
+
+def test_atari100k_table_against_the_published_der_by_hand():
+    from atari_dqn.scores import atari100k_reference, atari100k_table
+
+    pong, krull = atari100k_reference("pong"), atari100k_reference("krull")
+    assert (pong.random, pong.human, pong.der, pong.der_runs) == (-20.7, 14.6, -19.3, 5)
+    table = atari100k_table({"pong": [-21.0, -19.0], "krull": [2665.5]})
+    rows = table.splitlines()
+    # krull: ours is the human score (1.000); DER (2851.5 - 1598) / (2665.5 - 1598) = 1.174
+    assert rows[2] == "| Krull | 1598 | 2665.5 | 2851.5 | 2665.5 (1) | 1.174 | 1.000 |"
+    # pong: ours the mean -20 of two runs: (−20 + 20.7) / 35.3 = 0.020; DER 1.4 / 35.3 = 0.040
+    assert rows[3] == "| Pong | -20.7 | 14.6 | -19.3 | -20.0 (2) | 0.040 | 0.020 |"
+    assert rows[4].startswith("| **mean** over these 2 games |") and rows[4].endswith("| 0.607 | 0.510 |")
+    assert rows[5].endswith("| 0.607 | 0.510 |")  # two games: the median is their mean
+    with pytest.raises(ValueError, match="not one of the 26"):
+        atari100k_table({"adventure": [0.0]})

@@ -185,6 +185,8 @@ def catch_values(preset: str, steps: int = 6_000) -> dict:
                   precision="fp32")
     if not make_config(preset).noisy:
         values["epsilon_end"] = 0.05
+    if make_config(preset).distribution == "iqn":  # 8 fractions, not 64 and 32: the same learning, 8x cheaper
+        values.update(iqn_tau_samples=8, iqn_target_tau_samples=8, iqn_acting_tau_samples=8)
     return values
 
 

@@ -238,7 +238,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from atari_dqn import api
     from atari_dqn.files import write_text
     from atari_dqn.games import display_name
-    from atari_dqn.scores import comparison, comparison_lines
+    from atari_dqn.scores import DER_PUBLISHED, atari100k_reference, comparison, comparison_lines, human_normalized
 
     path: Path = args.run
     policy = api.load_policy(path, device=_device(args.device))
@@ -260,6 +260,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
     print(f"mean {result.mean:.1f} ± {result.std:.1f}")
     for line in comparison_lines(result.mean, config.game):
         print(line)
+    if result.protocol["name"] == "atari100k" and (der := atari100k_reference(config.game)) is not None:
+        print(f"{DER_PUBLISHED} after 100k agent steps: {der.der:g} (mean of {der.der_runs} runs); "
+              f"human-normalized {human_normalized(der.der, der):.1f}%")
     try:
         write_text(out_path, json.dumps({
             **result.to_dict(),

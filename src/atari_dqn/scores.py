@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import statistics
 from dataclasses import dataclass
 from functools import cache
 from typing import Any
@@ -109,3 +110,56 @@ def comparison_lines(mean_score: float, rom_id: str) -> list[str]:
         nature,
         f"human-normalized: {c['human_normalized_percent']:.1f}% ({BASELINES})",
     ]
+
+
+# ----------------------------------------------------------------- Atari 100k
+DER_PUBLISHED = "DER (van Hasselt et al. 2019)"
+
+
+@dataclass(frozen=True)
+class Atari100kScores:
+    """One game's row of `data/atari100k_scores.csv`: the baselines and Data-Efficient Rainbow's published mean."""
+
+    game: str
+    random: float
+    human: float
+    der: float
+    der_runs: int
+
+
+@cache
+def _atari100k() -> dict[str, Atari100kScores]:
+    path = resources.files("atari_dqn").joinpath("data", "atari100k_scores.csv")
+    with path.open(encoding="utf-8", newline="") as file:
+        return {row["game"]: Atari100kScores(row["game"], float(row["random"]), float(row["human"]),
+                                             float(row["der_vanhasselt2019"]), int(row["der_vanhasselt2019_runs"]))
+                for row in csv.DictReader(file)}
+
+
+def atari100k_reference(rom_id: str) -> Atari100kScores | None:
+    """The Atari 100k row of a ROM id such as 'demon_attack'; None for a game outside the 26."""
+    return _atari100k().get(rom_id)
+
+
+def atari100k_table(results: dict[str, list[float]]) -> str:
+    """A markdown table of Atari 100k results: per game (ROM id -> the final scores of its runs,
+    each a run's mean over its evaluation episodes) random, human, DER's published mean and this
+    package's mean, with both human-normalized (0 random, 1 human, as the benchmark's papers
+    write it), then the mean and median of the normalized scores over the games in the table."""
+    lines = ["| game | random | human | " + DER_PUBLISHED + " | atari-dqn `der` (runs) | human-normalized: DER "
+             "| human-normalized: atari-dqn |", "| --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    theirs, ours = [], []
+    for game in sorted(results):
+        ref = atari100k_reference(game)
+        if ref is None:
+            raise ValueError(f"{game} is not one of the 26 Atari 100k games")
+        mean = sum(results[game]) / len(results[game])
+        theirs.append(human_normalized(ref.der, ref) / 100)
+        ours.append(human_normalized(mean, ref) / 100)
+        lines.append(f"| {display_name(game)} | {_num(ref.random)} | {_num(ref.human)} | {_num(ref.der)} | "
+                     f"{mean:.1f} ({len(results[game])}) | {theirs[-1]:.3f} | {ours[-1]:.3f} |")
+    for label, statistic in (("mean", statistics.fmean), ("median", statistics.median)):
+        lines.append(f"| **{label}** over these {len(results)} games | | | | | {statistic(theirs):.3f} | "
+                     f"{statistic(ours):.3f} |")
+    return "\n".join(lines) + "\n"
+
