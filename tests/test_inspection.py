@@ -101,3 +101,27 @@ def test_the_tsne_map_places_every_recorded_state_with_its_value(inspected):
     marked = [p for p in points if p["thumbnail"]]
     assert 1 <= len(marked) <= 8 and all(p["episode"] == "0" for p in marked)  # thumbnails have screens
     assert (out / "tsne.png").read_bytes()[:4] == b"\x89PNG"
+
+
+@pytest.mark.parametrize("distribution, extra", [
+    ("c51", {}), ("qr", {"qr_quantiles": 16}),
+    ("iqn", {"iqn_tau_samples": 8, "iqn_target_tau_samples": 8, "iqn_acting_tau_samples": 4}),
+])
+def test_inspect_and_the_heldout_q_work_for_every_value_head(tmp_path, distribution, extra):
+    """Every head is read through its mean Q: the held-out max-Q is logged, and inspect's values
+    are the network's Q of the frames it saved."""
+    run = tmp_path / "run"
+    config = small_config(total_frames=4 * 500, distribution=distribution, log_period_steps=100, **extra)
+    Trainer(config, run, torch.device("cpu"), progress=False, tensorboard=False).run()
+    with open(run / "train.csv", newline="") as f:
+        heldout = [r["heldout_max_q"] for r in csv.DictReader(f)]
+    assert heldout[-1] != "" and np.isfinite(float(heldout[-1]))
+    out = tmp_path / "out"
+    assert main(["inspect", str(run), "--episodes", "1", "--out", str(out), "--device", "cpu"]) == 0
+    extremes = json.loads((out / "extremes.json").read_text())
+    arrays = np.load(out / "extremes.npz")
+    policy = load_policy(run, device="cpu")
+    for label in ("highest", "lowest"):
+        q = policy.q_values(arrays[f"{label}_stack"][None])[0]
+        assert q.max() == pytest.approx(extremes[label]["max_q"], rel=1e-5, abs=1e-6)
+    assert (out / "value-trace.csv").exists() and (out / "tsne.csv").exists()
