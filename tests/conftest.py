@@ -4,8 +4,9 @@ from pathlib import Path
 import pytest
 import torch
 
-# Two cores here and in CI: keep torch from oversubscribing them.
-torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
+# Two cores here and in CI: keep torch from oversubscribing them (OMP_NUM_THREADS=1 leaves a core
+# to a second process, such as a training run beside `make test-learning`).
+torch.set_num_threads(max(1, min(int(os.environ.get("OMP_NUM_THREADS") or 2), os.cpu_count() or 1)))
 
 
 @pytest.fixture

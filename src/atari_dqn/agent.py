@@ -32,6 +32,7 @@ from atari_dqn.config import Config
 from atari_dqn.networks import QNetwork, build_network
 from atari_dqn.optimizers import check_state, make_optimizer
 from atari_dqn.replay import Batch
+from atari_dqn.values import ValueHead
 
 
 @torch.no_grad()
@@ -139,7 +140,7 @@ class Agent:
         return value.bootstrap(take(next_out, next_q.argmax(dim=1)), returns, discounts)
 
     @property
-    def value(self) -> Any:
+    def value(self) -> ValueHead:
         """The value head (values.py) both networks share."""
         return self.online.value
 

@@ -34,7 +34,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from atari_dqn.values import ScalarValue, make_value
+from atari_dqn.values import ScalarValue, ValueHead, make_value
 
 HIDDEN_UNITS = 512
 
@@ -196,7 +196,7 @@ class QNetwork(nn.Module):
 
     def __init__(self, num_actions: int, history_frames: int = 4,
                  frame_shape: tuple[int, int] = (84, 84), *, bf16: bool = False, dueling: bool = False,
-                 noisy_sigma0: float | None = None, value: Any = None, torso: str = "nature",
+                 noisy_sigma0: float | None = None, value: ValueHead | None = None, torso: str = "nature",
                  hidden_units: int = HIDDEN_UNITS) -> None:
         super().__init__()
         self.num_actions = num_actions

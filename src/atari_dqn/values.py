@@ -161,7 +161,7 @@ class ImplicitQuantileValue(QuantileValue):
         return quantile_huber_loss(predicted, taus, targets, self.kappa)
 
 
-def make_value(config: Any) -> ScalarValue | CategoricalValue | QuantileValue | ImplicitQuantileValue:
+def make_value(config: Any) -> ValueHead:
     """The value head `config.distribution` names, with its settings."""
     kind = config.distribution
     if kind == "none":
