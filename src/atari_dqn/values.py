@@ -24,6 +24,7 @@ prioritized replay and bf16 combine with any of them unchanged:
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from typing import Any
 
 import torch
@@ -32,12 +33,23 @@ import torch.nn.functional as F
 DISTRIBUTIONS = ("none", "c51", "qr", "iqn")
 
 
-class ValueHead:
-    """What the value heads share: no sampled fractions (IQN has them), the loss as the priority."""
+class ValueHead(ABC):
+    """The five jobs of the module docstring. By default: no sampled fractions (IQN has them), and
+    the loss is the priority."""
 
     outputs = 1
     embedding_dim = 0  # the tau embedding's cosines (IQN's networks.TauEmbedding); 0: none
     tau_samples = target_tau_samples = acting_tau_samples = 0  # IQN's N, N' and K
+
+    @abstractmethod
+    def q(self, out: torch.Tensor) -> torch.Tensor: ...
+
+    @abstractmethod
+    def bootstrap(self, next_out: torch.Tensor, returns: torch.Tensor, discounts: torch.Tensor) -> torch.Tensor: ...
+
+    @abstractmethod
+    def loss(self, predicted: torch.Tensor, targets: torch.Tensor, taus: torch.Tensor | None = None
+             ) -> torch.Tensor: ...
 
     def draw_taus(self, batch: int, count: int, generator: torch.Generator | None) -> torch.Tensor | None:
         return None
