@@ -189,11 +189,15 @@ def test_gradients_reach_every_parameter():
 
 
 # --------------------------------------------------------------------------- bfloat16 option
-def test_bf16_network_matches_fp32_within_bfloat16_precision():
+@pytest.mark.parametrize("distribution", ["none", "c51", "qr", "iqn"])
+def test_bf16_network_matches_fp32_within_bfloat16_precision(distribution):
+    from atari_dqn.values import make_value
+
+    value = make_value(make_config("nature", {"distribution": distribution}))
     torch.manual_seed(0)
-    fp32 = QNetwork(6)
+    fp32 = QNetwork(6, value=value)
     torch.manual_seed(0)
-    bf16 = QNetwork(6, bf16=True)
+    bf16 = QNetwork(6, bf16=True, value=value)
     assert all(p.dtype == torch.float32 for p in bf16.parameters())  # weights stay float32
     for a, b in zip(fp32.parameters(), bf16.parameters(), strict=True):
         assert torch.equal(a, b)  # same init, only the layout differs
