@@ -147,3 +147,11 @@ def test_bad_input_is_one_line(tmp_path, capsys, setup, message):
 def test_moving_average_and_t_quantiles():
     assert moving_average(np.array([1.0, 3.0, 5.0]), window=2).tolist() == [1.0, 2.0, 4.0]
     assert t975(2) == 4.303 and t975(1000) == 1.96
+
+
+def test_every_distributional_preset_has_its_dopamine_curve():
+    from atari_dqn.plots import DOPAMINE_AGENT, dopamine_curve
+
+    for preset in ("c51", "qrdqn", "iqn", "rainbow", "dopamine-rainbow"):
+        curve = dopamine_curve("demon_attack", DOPAMINE_AGENT[preset])
+        assert curve is not None and len(curve["frames"]) == 200, preset  # 200 iterations of 1M frames
