@@ -205,17 +205,17 @@ def test_every_successor_solves_catch_like_dqn(tmp_path, preset):
 
 @pytest.mark.parametrize("preset", SUCCESSORS)
 def test_every_successor_trains_resumes_bit_for_bit_and_evaluates_on_a_real_rom(tmp_path, preset):
-    values = dict(game="demon_attack", num_envs=2, total_frames=4 * 1_000, replay_capacity_steps=4_000,
+    values = dict(game="demon_attack", num_envs=2, total_frames=4 * 850, replay_capacity_steps=4_000,
                   replay_start_steps=300, batch_size=8, target_update_period_steps=200,
                   epsilon_decay_after_replay_start_steps=500, eval_period_frames=0, log_period_steps=200,
                   heldout_states=32, checkpoint_period_frames=10**9)
-    if make_config(preset).distribution == "iqn":  # fewer fractions: the plumbing is the same, at a quarter the cost
-        values.update(iqn_tau_samples=16, iqn_target_tau_samples=16, iqn_acting_tau_samples=8)
+    if make_config(preset).distribution == "iqn":  # fewer fractions: the same plumbing, at an eighth of the cost
+        values.update(iqn_tau_samples=8, iqn_target_tau_samples=8, iqn_acting_tau_samples=4)
     config = make_config(preset, values)
     straight = Trainer(config, tmp_path / "straight", CPU, progress=False, tensorboard=False)
     straight.run()
     first = Trainer(config, tmp_path / "split", CPU, progress=False, tensorboard=False)
-    first.run(until_steps=700)
+    first.run(until_steps=600)
     first.save_checkpoint()
     first.metrics.close()
     first.env.close()
