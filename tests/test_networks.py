@@ -288,6 +288,14 @@ def test_noisy_layer_noise_shapes_factorization_and_mean_weights():
     eps_w = torch.outer(layer.noise_out, layer.noise_in)
     expected = x @ (layer.weight_mu + layer.weight_sigma * eps_w).T + layer.bias_mu + layer.bias_sigma * layer.noise_out
     torch.testing.assert_close(layer(x), expected)
+    # ... and the same gradients as that explicit weight (the layer never builds it)
+    explicit = [p.detach().clone().requires_grad_() for p in (layer.weight_mu, layer.weight_sigma,
+                                                              layer.bias_mu, layer.bias_sigma)]
+    weight = explicit[0] + explicit[1] * eps_w
+    (x @ weight.T + explicit[2] + explicit[3] * layer.noise_out).square().sum().backward()
+    layer(x).square().sum().backward()
+    for got, want in zip((layer.weight_mu, layer.weight_sigma, layer.bias_mu, layer.bias_sigma), explicit):
+        torch.testing.assert_close(got.grad, want.grad)
     noisy_out = layer(x)
     layer.reset_noise(g)
     assert not torch.allclose(layer(x), noisy_out)  # fresh noise, a different output

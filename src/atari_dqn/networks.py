@@ -113,8 +113,10 @@ class NoisyLinear(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not self.noise:
             return F.linear(x, self.weight_mu, self.bias_mu)
-        weight = self.weight_mu + self.weight_sigma * torch.outer(self.noise_out, self.noise_in)
-        return F.linear(x, weight, self.bias_mu + self.bias_sigma * self.noise_out)
+        # x (mu_w + sigma_w * e_out e_in^T)^T = x mu_w^T + ((x * e_in) sigma_w^T) * e_out: the same
+        # product without building the p x q noisy weight (three passes over it) at every forward.
+        noisy = F.linear(x * self.noise_in, self.weight_sigma) * self.noise_out
+        return F.linear(x, self.weight_mu, self.bias_mu + self.bias_sigma * self.noise_out) + noisy
 
 
 def _linear(in_features: int, out_features: int, noisy_sigma0: float | None) -> nn.Module:
