@@ -35,12 +35,14 @@ tensorboard: install
 	$(BIN)/tensorboard --logdir $(dir $(RUN))
 
 # `make test` stays under 15 minutes on 2 cores (CI runs it); `make test-learning` runs each
-# successor agent learning Catch to DQN's bar (about 17 minutes more).
+# successor agent learning Catch to DQN's bar. Both run one single-threaded pytest worker per
+# core: on 2 cores two one-thread processes do 1.7x the work of one two-thread process.
+TEST_WORKERS ?= auto
 test: install
-	$(BIN)/python -m pytest -q -m "not learning"
+	OMP_NUM_THREADS=1 $(BIN)/python -m pytest -q -m "not learning" -n $(TEST_WORKERS) --dist worksteal
 
 test-learning: install
-	$(BIN)/python -m pytest -q -m learning
+	OMP_NUM_THREADS=1 $(BIN)/python -m pytest -q -m learning -n $(TEST_WORKERS) --dist worksteal
 
 clean:
 	rm -rf $(VENV) build src/*.egg-info .pytest_cache

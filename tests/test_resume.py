@@ -18,6 +18,7 @@ from atari_dqn import checkpoint
 from atari_dqn.checkpoint import complete_checkpoints, load_run_checkpoint
 from atari_dqn.config import make_config
 from atari_dqn.errors import UserError
+from atari_dqn.networks import cpu_has_bf16
 from atari_dqn.train import Trainer
 
 
@@ -58,6 +59,8 @@ def without_timing(table):
 @pytest.mark.parametrize("game, precision", [("catch", "fp32"), ("catch", "bf16"), ("demon_attack", "auto")])
 def test_stopped_and_resumed_run_equals_an_uninterrupted_one_bit_for_bit(tmp_path, cpu, game, precision):
     config = small_config(game, precision=precision)
+    if precision == "bf16" and not cpu_has_bf16():  # emulated bf16 is slow: 40 updates on each side of the stop
+        config = small_config(game, precision=precision, total_frames=4 * 1_010, replay_start_steps=690)
     straight = Trainer(config, tmp_path / "straight", cpu, progress=False, tensorboard=False)
     straight.run()
 

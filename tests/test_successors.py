@@ -140,6 +140,32 @@ def test_adam_state_survives_a_round_trip_and_a_foreign_state_is_refused():
         rmsprop.load_state_dict(state)
 
 
+def test_an_unfused_adam_checkpoint_resumes_fused_with_the_same_numbers():
+    """Runs saved before Adam was fused hold `fused: None` in their param groups: they resume, the
+    step stays fused, and it computes what the unfused step does. A changed lr is still refused."""
+    config = make_config("mdqn", {"precision": "fp32"})
+    agent = Agent(6, config, CPU)
+    assert agent.optimizer.param_groups[0]["fused"] is True
+    agent.learn(batch_of(4))
+    state = copy.deepcopy(agent.state_dict())
+    for group in state["optimizer"]["param_groups"]:
+        group["fused"] = None  # what an older checkpoint holds
+    resumed, unfused = Agent(6, config, CPU), Agent(6, config, CPU)
+    resumed.load_state_dict(copy.deepcopy(state))
+    assert resumed.optimizer.param_groups[0]["fused"] is True
+    unfused.load_state_dict(copy.deepcopy(state))
+    for group in unfused.optimizer.param_groups:
+        group.update(fused=False, foreach=False)  # torch's plain per-tensor Adam
+    resumed.learn(batch_of(4)), unfused.learn(batch_of(4))
+    before = state["online"]
+    for (name, x), y in zip(resumed.online.named_parameters(), unfused.online.parameters(), strict=True):
+        torch.testing.assert_close(x, y, rtol=1e-5, atol=1e-7)
+        assert not torch.equal(x, before[name]), name  # the step moved it
+    state["optimizer"]["param_groups"][0]["lr"] = 2 * config.learning_rate
+    with pytest.raises(ValueError, match="optimizer settings"):
+        Agent(6, config, CPU).load_state_dict(state)
+
+
 # --------------------------------------------------------------------------- settings
 def test_every_agent_has_a_summary_and_its_own_settings():
     assert set(AGENT_SUMMARIES) == set(PRESETS)
@@ -211,6 +237,8 @@ def test_every_successor_trains_resumes_bit_for_bit_and_evaluates_on_a_real_rom(
                   heldout_states=32, checkpoint_period_frames=10**9)
     if make_config(preset).distribution == "iqn":  # fewer fractions: the same plumbing, at an eighth of the cost
         values.update(iqn_tau_samples=8, iqn_target_tau_samples=8, iqn_acting_tau_samples=4)
+    if make_config(preset).update_period_steps < 4:  # der: its replay ratio has its own test in test_train
+        values["update_period_steps"] = 4
     config = make_config(preset, values)
     straight = Trainer(config, tmp_path / "straight", CPU, progress=False, tensorboard=False)
     straight.run()

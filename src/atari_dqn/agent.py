@@ -30,7 +30,7 @@ import torch.nn.functional as F
 
 from atari_dqn.config import Config
 from atari_dqn.networks import QNetwork, build_network
-from atari_dqn.optimizers import check_state, make_optimizer
+from atari_dqn.optimizers import IMPLEMENTATION_KEYS, check_state, make_optimizer
 from atari_dqn.replay import Batch
 from atari_dqn.values import ValueHead
 
@@ -162,8 +162,11 @@ class Agent:
         self.online.load_state_dict(state["online"])
         self.target.load_state_dict(state["target"])
         self.optimizer.load_state_dict(copy.deepcopy(state["optimizer"]))  # never share tensors
-        for group, saved in zip(self.optimizer.param_groups, self._optimizer_settings):
-            if {key: group.get(key) for key in saved} != saved:
+        for group, ours in zip(self.optimizer.param_groups, self._optimizer_settings):
+            # how torch runs the step (fused, foreach) is this version's choice, not the checkpoint's:
+            # an older run's unfused Adam resumes fused, with the same numbers
+            group.update({key: ours[key] for key in IMPLEMENTATION_KEYS if key in ours})
+            if {key: group.get(key) for key in ours} != ours:
                 raise ValueError("the optimizer settings in the checkpoint differ from the run's config")
         check_state(self.optimizer)
         self.rng.bit_generator.state = state["rng"]

@@ -65,6 +65,9 @@ class DeepMindRMSprop(torch.optim.Optimizer):
 _STATE_KEYS = {DeepMindRMSprop: DeepMindRMSprop.STATE_KEYS,
                torch.optim.Adam: frozenset({"step", "exp_avg", "exp_avg_sq"})}
 _SCALAR_STATE = frozenset({"step"})
+# Settings of an optimizer's param group that choose how torch computes the step, not what it
+# computes: a checkpoint's values for them give way to the running version's.
+IMPLEMENTATION_KEYS = ("fused", "foreach", "capturable", "differentiable")
 
 
 def make_optimizer(params: Iterable[torch.nn.Parameter], config) -> torch.optim.Optimizer:
