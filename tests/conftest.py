@@ -4,8 +4,8 @@ from pathlib import Path
 import pytest
 import torch
 
-# Two cores here and in CI: keep torch from oversubscribing them (OMP_NUM_THREADS=1 leaves a core
-# to a second process, such as a training run beside `make test-learning`).
+# Two cores here and in CI: keep torch from oversubscribing them. `make test` sets OMP_NUM_THREADS=1
+# for its one pytest worker per core; a plain `pytest` takes both cores.
 torch.set_num_threads(max(1, min(int(os.environ.get("OMP_NUM_THREADS") or 2), os.cpu_count() or 1)))
 
 
