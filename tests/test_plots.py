@@ -152,6 +152,12 @@ def test_moving_average_and_t_quantiles():
 def test_every_distributional_preset_has_its_dopamine_curve():
     from atari_dqn.plots import DOPAMINE_AGENT, dopamine_curve
 
-    for preset in ("c51", "qrdqn", "iqn", "rainbow", "dopamine-rainbow"):
-        curve = dopamine_curve("demon_attack", DOPAMINE_AGENT[preset])
+    # each paper's agent beside Dopamine's own version of it (Dopamine has one Rainbow for both)
+    counterpart = {"c51": "C51", "qrdqn": "QR-DQN", "iqn": "IQN", "rainbow": "Rainbow", "dopamine-rainbow": "Rainbow"}
+    curves = {}
+    for preset, agent in counterpart.items():
+        assert DOPAMINE_AGENT[preset] == agent, preset
+        curve = dopamine_curve("demon_attack", agent)
         assert curve is not None and len(curve["frames"]) == 200, preset  # 200 iterations of 1M frames
+        curves[agent] = tuple(curve["mean"])
+    assert len(set(curves.values())) == 4  # four different agents' curves, not one read four times

@@ -96,5 +96,10 @@ def test_atari100k_table_against_the_published_der_by_hand():
     assert rows[3] == "| Pong | -20.7 | 14.6 | -19.3 | -20.0 (2) | 0.040 | 0.020 |"
     assert rows[4].startswith("| **mean** over these 2 games |") and rows[4].endswith("| 0.607 | 0.510 |")
     assert rows[5].endswith("| 0.607 | 0.510 |")  # two games: the median is their mean
+    # a third game, boxing, ours (6.1 - 0.1) / 12 = 0.500, DER 0.1 / 12 = 0.008: now the median is
+    # the middle game's (ours 0.500, DER pong's 0.040), the mean (1.174 + 0.040 + 0.008) / 3 = 0.407
+    rows = atari100k_table({"pong": [-21.0, -19.0], "krull": [2665.5], "boxing": [6.1]}).splitlines()
+    assert rows[2] == "| Boxing | 0.1 | 12.1 | 0.2 | 6.1 (1) | 0.008 | 0.500 |"
+    assert rows[5].endswith("| 0.407 | 0.507 |") and rows[6].endswith("| 0.040 | 0.500 |")
     with pytest.raises(ValueError, match="not one of the 26"):
         atari100k_table({"adventure": [0.0]})
