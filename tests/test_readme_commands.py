@@ -193,6 +193,35 @@ def test_every_command_the_page_shows_runs_as_shown(page, tmp_path, cli_env):
     print("\n".join(session.log))
 
 
+# Commands whose output depends on nothing but the code: where a page shows it, it must be theirs.
+EXACT_OUTPUT = ("atari-dqn agents",)
+
+
+def shown_output(page: str, command: str) -> list[str]:
+    """Every output a page shows for `$ command` (the lines up to the next prompt or the block's end)."""
+    outputs = []
+    for block in re.findall(r"```\w*\n(.*?)```", (ROOT / page).read_text(), flags=re.S):
+        lines = block.splitlines()
+        for i, line in enumerate(lines):
+            if line == f"$ {command}":
+                rest = lines[i + 1:]
+                end = next((j for j, later in enumerate(rest) if later.startswith("$ ")), len(rest))
+                outputs.append("\n".join(rest[:end]).strip())
+    return outputs
+
+
+@pytest.mark.parametrize("command", EXACT_OUTPUT)
+def test_the_output_the_pages_show_is_the_command_s_own(command, capsys):
+    from atari_dqn.cli import main
+
+    assert main(shlex.split(command)[1:]) == 0
+    real = capsys.readouterr().out.strip()
+    shown = [out for page in PAGES for out in shown_output(page, command)]
+    assert shown, f"no page shows `{command}` any more: drop it from EXACT_OUTPUT"
+    for out in shown:
+        assert out == real
+
+
 def test_commands_written_in_the_prose_parse_with_the_real_parser():
     from atari_dqn.cli import build_parser
 
