@@ -149,6 +149,22 @@ def test_moving_average_and_t_quantiles():
     assert t975(2) == 4.303 and t975(1000) == 1.96
 
 
+def test_runs_of_different_agents_are_named_by_agent_and_what_each_changed():
+    """nature and double with the same --set, and a plain rainbow: each legend names its agent and
+    only the settings its run changed from that agent's preset, not every setting the presets differ in."""
+    from types import SimpleNamespace
+
+    from atari_dqn.config import make_config
+    from atari_dqn.plots import group_labels
+
+    change = {"epsilon_decay_after_replay_start_steps": 100_000}
+    runs = [SimpleNamespace(config=make_config("nature", change)), SimpleNamespace(config=make_config("double", change)),
+            SimpleNamespace(config=make_config("rainbow", {"seed": 3}))]
+    assert group_labels([[run] for run in runs]) == [
+        "nature, epsilon_decay_after_replay_start_steps=100000 (seed 0)",
+        "double, epsilon_decay_after_replay_start_steps=100000 (seed 0)", "rainbow (seed 3)"]
+
+
 def test_every_distributional_preset_has_its_dopamine_curve():
     from atari_dqn.plots import DOPAMINE_AGENT, dopamine_curve
 
