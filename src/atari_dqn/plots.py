@@ -136,12 +136,11 @@ def group_labels(groups: list[list[RunData]]) -> list[str]:
     differing = [k for k in settings[0] if len({json.dumps(s.get(k)) for s in settings}) > 1]
     labels = []
     for s, group in zip(settings, groups):
-        shown = [k for k in differing if k != "game"]
+        names, shown = [], [k for k in differing if k not in ("game", "preset")]
         if "preset" in differing:  # other agents: name each, and only what its run changed from its preset
             preset = make_config(s["preset"]).to_dict()
-            shown = [k for k in shown if k != "preset" and json.dumps(s.get(k)) != json.dumps(preset.get(k))]
-        what = ", ".join(([s["preset"]] if "preset" in differing else []) + [f"{k}={s[k]}" for k in shown]) \
-            or s["preset"]
+            names, shown = [s["preset"]], [k for k in shown if json.dumps(s.get(k)) != json.dumps(preset.get(k))]
+        what = ", ".join(names + [f"{k}={s[k]}" for k in shown]) or s["preset"]
         seeds = ", ".join(str(run.config.seed) for run in group)
         labels.append(f"{what} (seed{'s' if len(group) > 1 else ''} {seeds})")
     return labels
