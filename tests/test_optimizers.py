@@ -47,6 +47,15 @@ def reference(w0, grads, lr, gradient_momentum, squared_gradient_momentum, min_s
     return history
 
 
+@pytest.fixture(params=[None, False], ids=["fused", "foreach"], autouse=True)
+def implementation(request, monkeypatch):
+    """Every test runs twice: with the fused CPU kernel (the default) and with the foreach ops."""
+    if request.param is False:
+        original = DeepMindRMSprop.__init__
+        monkeypatch.setattr(DeepMindRMSprop, "__init__", lambda self, *a, **k: original(self, *a, **{"fused": False, **k}))
+    return request.param
+
+
 def run(optimizer_cls, w0, grads, **kwargs):
     p = torch.nn.Parameter(w0.clone())
     opt = optimizer_cls([p], **kwargs)
@@ -299,3 +308,52 @@ def test_report_preset_runs_plain_rmsprop_by_the_formula():
     centered = reference(W0, GRADS, c.learning_rate, c.rmsprop_gradient_momentum,
                          c.rmsprop_squared_gradient_momentum, c.rmsprop_min_squared_gradient)
     assert not torch.allclose(p.detach(), centered[-1], rtol=1e-6, atol=0)
+
+
+# --------------------------------------------------------------------------- the fused kernel
+@pytest.mark.parametrize("centered", [True, False])
+def test_fused_kernel_matches_the_foreach_ops_float32(centered):
+    """Nature-sized tensors (the fc layer's 3136 x 512), many steps: the one-pass kernel and the
+    eight foreach passes agree to float32 rounding, weights and both running averages."""
+    gen = torch.Generator().manual_seed(0)
+    shapes = [(32, 4, 8, 8), (32,), (512, 3136), (6,)]
+    start = [torch.randn(s, generator=gen) for s in shapes]
+    grads = [[torch.randn(s, generator=gen) * 10 ** torch.randint(-4, 1, s, generator=gen) for s in shapes]
+             for _ in range(6)]
+    results = []
+    for fused in (True, False):
+        params = [torch.nn.Parameter(w.clone()) for w in start]
+        opt = DeepMindRMSprop(params, lr=0.01, gradient_momentum=0.9, squared_gradient_momentum=0.8,
+                              min_squared_gradient=0.01, centered=centered, fused=fused)
+        for step in grads:
+            for p, g in zip(params, step):
+                p.grad = g.clone()
+            opt.step()
+        results.append((params, opt))
+    (fused_params, fused_opt), (plain_params, plain_opt) = results
+    assert all(not torch.equal(p, w) for p, w in zip(fused_params, start))
+    for a, b in zip(fused_params, plain_params):
+        torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-7)
+        for key in ("mean_grad", "mean_square"):
+            torch.testing.assert_close(fused_opt.state[a][key], plain_opt.state[b][key], rtol=1e-6, atol=1e-9)
+
+
+def test_fused_kernel_runs_on_cpu_and_falls_back_where_it_cannot(monkeypatch):
+    """Contiguous CPU tensors go through the kernel; a strided one makes its group take the foreach ops."""
+    import atari_dqn.optimizers as optimizers
+
+    calls = []
+    kernel = optimizers._rmsprop_kernel()
+    monkeypatch.setattr(optimizers, "_rmsprop_kernel", lambda: lambda *a: (calls.append(1), kernel(*a)))
+    p = torch.nn.Parameter(W0.clone().float())
+    opt = DeepMindRMSprop([p], **HYPER, fused=None)  # None (the default): the kernel where it applies
+    p.grad = GRADS[0].float()
+    opt.step()
+    assert calls == [1]
+    strided = torch.nn.Parameter(torch.zeros(3, 2).t())  # not contiguous
+    opt = DeepMindRMSprop([strided], **HYPER, fused=None)
+    strided.grad = GRADS[0].float()
+    opt.step()
+    assert calls == [1]
+    want = reference(torch.zeros(2, 3, dtype=torch.float64), GRADS[:1], **HYPER)[0]
+    torch.testing.assert_close(strided.detach().double(), want, rtol=1e-5, atol=1e-6)

@@ -8,13 +8,49 @@
 with c = 0.01 gives steps up to 10x larger, so it is not the paper's optimizer. The variance
 estimate g2 - g^2 is clamped at 0: with unequal momenta (or rounding) it can dip below.
 With `centered=False` the rule is w <- w - lr * grad / sqrt(g2 + c), plain RMSProp.
+
+On the CPU the step is one fused pass over each parameter (`_rmsprop_kernel`, compiled by numba:
+0.9 ms for the Nature network's 1.7M weights, against 5.7 ms for the eight foreach passes it
+replaces on this project's 2-core machine); elsewhere (a CUDA device, or `fused=False`) it is
+torch's foreach ops, the same rule to rounding.
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterable
+from functools import cache
 
+import numpy as np
 import torch
+
+
+@cache
+def _rmsprop_kernel():
+    """The fused step, compiled on first use (about a second; cached on disk after that)."""
+    import numba
+
+    @numba.njit(fastmath={"contract"}, error_model="numpy", boundscheck=False, nogil=True, cache=True)
+    def rmsprop(weight, grad, mean_grad, mean_square, lr, gradient_weight, square_momentum, square_weight,
+                min_square, centered):
+        # the same operations, in the same order, as the foreach path below (FMA contraction aside);
+        # every scalar comes in the arrays' dtype, so float32 stays float32
+        zero = weight.dtype.type(0.0)
+        for i in range(weight.shape[0]):
+            g = grad[i]
+            mean = mean_grad[i] + gradient_weight * (g - mean_grad[i])
+            square = mean_square[i] * square_momentum + square_weight * g * g
+            mean_grad[i] = mean
+            mean_square[i] = square
+            variance = max(square - mean * mean, zero) if centered else square
+            weight[i] -= lr * g / np.sqrt(variance + min_square)
+
+    return rmsprop
+
+
+def _fusable(p: torch.Tensor) -> bool:
+    grad = p.grad
+    return (p.device.type == "cpu" and p.dtype in (torch.float32, torch.float64) and p.is_contiguous()
+            and grad is not None and not grad.is_sparse and grad.dtype == p.dtype and grad.is_contiguous())
 
 
 class DeepMindRMSprop(torch.optim.Optimizer):
@@ -24,10 +60,11 @@ class DeepMindRMSprop(torch.optim.Optimizer):
 
     def __init__(self, params: Iterable[torch.nn.Parameter], lr: float = 0.00025,
                  gradient_momentum: float = 0.95, squared_gradient_momentum: float = 0.95,
-                 min_squared_gradient: float = 0.01, centered: bool = True) -> None:
+                 min_squared_gradient: float = 0.01, centered: bool = True, fused: bool | None = None) -> None:
+        """`fused`: None or True, the fused CPU kernel wherever it applies; False, always the foreach ops."""
         defaults = dict(lr=lr, gradient_momentum=gradient_momentum,
                         squared_gradient_momentum=squared_gradient_momentum,
-                        min_squared_gradient=min_squared_gradient, centered=centered)
+                        min_squared_gradient=min_squared_gradient, centered=centered, fused=fused)
         super().__init__(params, defaults)
 
     @torch.no_grad()
@@ -44,6 +81,9 @@ class DeepMindRMSprop(torch.optim.Optimizer):
                 if not self.state[p]:
                     self.state[p]["mean_grad"] = torch.zeros_like(p)
                     self.state[p]["mean_square"] = torch.zeros_like(p)
+            if group.get("fused") is not False and all(_fusable(p) for p in params):
+                self._fused_step(group, params)
+                continue
             means = [self.state[p]["mean_grad"] for p in params]
             squares = [self.state[p]["mean_square"] for p in params]
             torch._foreach_lerp_(means, grads, 1.0 - group["gradient_momentum"])
@@ -58,6 +98,18 @@ class DeepMindRMSprop(torch.optim.Optimizer):
             torch._foreach_sqrt_(denom)
             torch._foreach_addcdiv_(params, grads, denom, value=-group["lr"])
         return None
+
+    def _fused_step(self, group: dict, params: list[torch.Tensor]) -> None:
+        kernel = _rmsprop_kernel()
+        for p in params:
+            state = self.state[p]
+            scalar = np.float32 if p.dtype == torch.float32 else np.float64
+            flat = lambda t: t.detach().view(-1).numpy()  # noqa: E731  (views: updated in place)
+            kernel(flat(p), flat(p.grad), flat(state["mean_grad"]), flat(state["mean_square"]),
+                   scalar(group["lr"]), scalar(1.0 - group["gradient_momentum"]),
+                   scalar(group["squared_gradient_momentum"]), scalar(1.0 - group["squared_gradient_momentum"]),
+                   scalar(group["min_squared_gradient"]),
+                   bool(group["centered"]))
 
 
 # What each optimizer keeps per parameter once it has updated it: tensors shaped like the
