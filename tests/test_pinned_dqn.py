@@ -3,6 +3,11 @@ before the successors' seams were cut (head, sampler, per-sample loss, optimizer
 not move. Regenerate only for a change that is meant to alter DQN itself:
 
     python tests/test_pinned_dqn.py --write
+
+Regenerated once for rounding alone (atari-dqn 0.3, the speed issue): the fused RMSProp kernel
+takes IEEE square roots where torch's vectorized sqrt is off by an ulp, and the CPU convolutions
+run channels-last. With the foreach step and contiguous convolutions forced, that code still
+reproduced the earlier file exactly (every loss, Q and weight sum equal).
 """
 
 from __future__ import annotations

@@ -20,9 +20,11 @@ torso's features are multiplied by an embedding of each fraction tau, and the he
 PyTorch's default layer initialisation, uniform in +-1/sqrt(fan_in) for weights and biases, is
 the same as the Torch7 default that DeepMind's released DQN code used.
 
-On CPUs with native bfloat16 (AMX, or AVX-512 BF16) the torso and the head's hidden layer can
-run in bfloat16 autocast with channels-last tensors, about 1.4x more updates per second on this
-project's machines; the head's output layer and everything after it (targets, loss) stay float32.
+On the CPU the convolutions run on channels-last tensors (oneDNN's fast layout: the Nature
+torso's forward and backward take 1.35x less time in float32 on a 2-core AVX2 EPYC). On CPUs with
+native bfloat16 (AMX, or AVX-512 BF16) the torso and the head's hidden layer can also run in
+bfloat16 autocast, about 1.4x more updates per second on this project's machines; the head's
+output layer and everything after it (targets, loss) stay float32.
 """
 
 from __future__ import annotations
@@ -199,10 +201,11 @@ class QNetwork(nn.Module):
     def __init__(self, num_actions: int, history_frames: int = 4,
                  frame_shape: tuple[int, int] = (84, 84), *, bf16: bool = False, dueling: bool = False,
                  noisy_sigma0: float | None = None, value: ValueHead | None = None, torso: str = "nature",
-                 hidden_units: int = HIDDEN_UNITS) -> None:
+                 hidden_units: int = HIDDEN_UNITS, channels_last: bool | None = None) -> None:
         super().__init__()
         self.num_actions = num_actions
         self.bf16 = bf16
+        self.channels_last = bf16 if channels_last is None else channels_last
         self.value = ScalarValue() if value is None else value
         self.torso = TORSOS[torso](history_frames, frame_shape)
         self.tau_embedding: TauEmbedding | None = None
@@ -215,7 +218,7 @@ class QNetwork(nn.Module):
                                                              self.value.outputs, hidden_units)
         self.noisy_layers = [m for m in self.modules() if isinstance(m, NoisyLinear)]
         self.eval_noise = True  # noisy layers keep their noise in eval mode (build_network: config.noisy_eval)
-        if bf16:
+        if self.channels_last:
             self.torso.to(memory_format=torch.channels_last)
 
     @property
@@ -240,10 +243,12 @@ class QNetwork(nn.Module):
     def features(self, frames: torch.Tensor, taus: torch.Tensor | None = None) -> torch.Tensor:
         """The last hidden layer (B, 512; dueling: B, 1024; IQN: B * T rows) in float32: what the
         output layer reads."""
+        if self.channels_last:
+            frames = frames.contiguous(memory_format=torch.channels_last)
         if not self.bf16:
             return self._hidden(self.torso(frames), taus)
         with torch.autocast(frames.device.type, dtype=torch.bfloat16):
-            hidden = self._hidden(self.torso(frames.contiguous(memory_format=torch.channels_last)), taus)
+            hidden = self._hidden(self.torso(frames), taus)
         return hidden.float()
 
     def _hidden(self, features: torch.Tensor, taus: torch.Tensor | None) -> torch.Tensor:
@@ -300,9 +305,11 @@ class QNetwork(nn.Module):
 def build_network(config: Any, num_actions: int, device: torch.device | str = "cpu") -> QNetwork:
     """The network a run of `config` trains, plays and exports: the only place one is built."""
     device = torch.device(device)
-    network = QNetwork(num_actions, config.history_frames, bf16=use_bf16(config.precision, device),
+    bf16 = use_bf16(config.precision, device)
+    network = QNetwork(num_actions, config.history_frames, bf16=bf16,
                        dueling=config.dueling, noisy_sigma0=config.noisy_sigma0 if config.noisy else None,
-                       value=make_value(config), torso=config.torso, hidden_units=config.hidden_units)
+                       value=make_value(config), torso=config.torso, hidden_units=config.hidden_units,
+                       channels_last=bf16 or device.type == "cpu")
     network.eval_noise = config.noisy_eval == "noise"
     return network.to(device)
 
