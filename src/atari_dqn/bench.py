@@ -70,6 +70,31 @@ def _sampler_us(config: Config, slots: int, rng: np.random.Generator, seconds: f
     return 1e6 / _rate(draw_and_update, seconds)
 
 
+def train_steps_per_s(config: Config, device: torch.device, seconds: float, warmup_steps: int = 2_000) -> float:
+    """Agent steps per second of the real training loop (acting, env, replay, updates at the
+    config's replay ratio) once learning has started: `warmup_steps` random steps first, then
+    about `seconds` of training, in a temporary run directory with a 100k-step memory."""
+    from atari_dqn.train import Trainer
+
+    k = config.num_envs
+    loop_config = config.replace(replay_capacity_steps=100_000, replay_start_steps=warmup_steps,
+                                 batch_size=min(config.batch_size, warmup_steps),
+                                 total_frames=10**12, eval_period_frames=0, checkpoint_period_frames=10**12,
+                                 heldout_states=100)
+    with tempfile.TemporaryDirectory() as tmp:
+        trainer = Trainer(loop_config, tmp, device, progress=False, tensorboard=False)
+        try:
+            trainer.run(until_steps=warmup_steps + 200)
+            start_steps, start = trainer.counters.steps, time.perf_counter()
+            step = max(200, int(50 * k))
+            while time.perf_counter() - start < seconds:
+                trainer.run(until_steps=trainer.counters.steps + step)
+            return (trainer.counters.steps - start_steps) / (time.perf_counter() - start)
+        finally:
+            trainer.env.close()
+            trainer.metrics.close()
+
+
 def run_bench(game: str, *, device: torch.device, num_envs: int | None = None, seconds: float = 10.0,
               preset: str = "nature") -> dict[str, Any]:
     """Measure every part of the agent `preset`, then the whole loop; a flat dict of numbers and facts."""
@@ -123,23 +148,7 @@ def run_bench(game: str, *, device: torch.device, num_envs: int | None = None, s
         report["sampler_share_of_update"] = report["sampler_us"] * report["updates_per_s"] / 1e6
 
     # The whole training loop at the paper's replay ratio, after a short random warm-up.
-    from atari_dqn.train import Trainer
-
-    warmup_steps = 2_000
-    loop_config = config.replace(replay_capacity_steps=100_000, replay_start_steps=warmup_steps,
-                                 batch_size=min(config.batch_size, warmup_steps),
-                                 total_frames=10**12, eval_period_frames=0, checkpoint_period_frames=10**12,
-                                 heldout_states=100)
-    with tempfile.TemporaryDirectory() as tmp:
-        trainer = Trainer(loop_config, tmp, device, progress=False, tensorboard=False)
-        trainer.run(until_steps=warmup_steps + 200)
-        start_steps, start = trainer.counters.steps, time.perf_counter()
-        step = max(200, int(50 * k))
-        while time.perf_counter() - start < seconds:
-            trainer.run(until_steps=trainer.counters.steps + step)
-        report["train_steps_per_s"] = (trainer.counters.steps - start_steps) / (time.perf_counter() - start)
-        trainer.env.close()
-        trainer.metrics.close()
+    report["train_steps_per_s"] = train_steps_per_s(config, device, seconds)
 
     steps_per_update = config.update_period_steps / config.period_updates
     predicted = 1.0 / (1.0 / report["env_steps_per_s"] + 1.0 / (steps_per_update * report["updates_per_s"]))

@@ -58,7 +58,7 @@ class ConvTorso(nn.Module):
             self.out_features = self.convs(torch.zeros(1, history_frames, *frame_shape)).shape[1]
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
-        return self.convs(frames.float() / 255.0)
+        return self.convs(frames.to(torch.float32).div_(255.0))  # in place: one float copy, not two
 
 
 class NatureTorso(ConvTorso):

@@ -47,10 +47,22 @@ def _rmsprop_kernel():
     return rmsprop
 
 
+def _dense(t: torch.Tensor) -> bool:
+    """Whether the elements fill their memory with no gaps: contiguous, or channels-last (conv weights)."""
+    return t.is_contiguous() or (t.dim() == 4 and t.is_contiguous(memory_format=torch.channels_last))
+
+
 def _fusable(p: torch.Tensor) -> bool:
+    """The kernel walks the memory of a parameter, its gradient and its state in step: all CPU, dense,
+    with one layout."""
     grad = p.grad
-    return (p.device.type == "cpu" and p.dtype in (torch.float32, torch.float64) and p.is_contiguous()
-            and grad is not None and not grad.is_sparse and grad.dtype == p.dtype and grad.is_contiguous())
+    return (p.device.type == "cpu" and p.dtype in (torch.float32, torch.float64) and _dense(p)
+            and grad is not None and not grad.is_sparse and grad.dtype == p.dtype and grad.stride() == p.stride())
+
+
+def _memory(t: torch.Tensor) -> np.ndarray:
+    """A dense tensor's elements in memory order, as a writable 1-D numpy view."""
+    return t.detach().as_strided((t.numel(),), (1,)).numpy()
 
 
 class DeepMindRMSprop(torch.optim.Optimizer):
@@ -103,9 +115,11 @@ class DeepMindRMSprop(torch.optim.Optimizer):
         kernel = _rmsprop_kernel()
         for p in params:
             state = self.state[p]
+            for key in ("mean_grad", "mean_square"):
+                if state[key].stride() != p.stride():  # loaded in another layout (an older, contiguous network)
+                    state[key] = torch.empty_like(p).copy_(state[key])
             scalar = np.float32 if p.dtype == torch.float32 else np.float64
-            flat = lambda t: t.detach().view(-1).numpy()  # noqa: E731  (views: updated in place)
-            kernel(flat(p), flat(p.grad), flat(state["mean_grad"]), flat(state["mean_square"]),
+            kernel(_memory(p), _memory(p.grad), _memory(state["mean_grad"]), _memory(state["mean_square"]),
                    scalar(group["lr"]), scalar(1.0 - group["gradient_momentum"]),
                    scalar(group["squared_gradient_momentum"]), scalar(1.0 - group["squared_gradient_momentum"]),
                    scalar(group["min_squared_gradient"]),
