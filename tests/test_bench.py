@@ -7,7 +7,8 @@ import pytest
 from atari_dqn.cli import main
 
 KEYS = ("env_steps_per_s", "updates_per_s", "train_steps_per_s", "replay_bytes_per_transition",
-        "replay_sample_us", "act_us", "predicted_train_steps_per_s", "loop_efficiency")
+        "replay_sample_us", "act_us", "predicted_train_steps_per_s", "loop_efficiency",
+        "overlap_bound_steps_per_s", "loop_efficiency_overlap")
 
 
 def test_bench_reports_every_part_and_the_whole(capsys):
@@ -23,6 +24,12 @@ def test_bench_reports_every_part_and_the_whole(capsys):
     assert abs(report["predicted_train_steps_per_s"] - predicted) < 1e-6 * predicted
     assert report["loop_efficiency"] == pytest.approx(report["train_steps_per_s"]
                                                       / report["predicted_train_steps_per_s"], rel=1e-3)
+    # the overlapped bound: the slower of env and learner, never below the serial one
+    assert report["overlap_bound_steps_per_s"] == pytest.approx(
+        min(report["env_steps_per_s"], 4 * report["updates_per_s"]), rel=1e-9)
+    assert report["overlap_bound_steps_per_s"] > report["predicted_train_steps_per_s"]
+    assert report["loop_efficiency_overlap"] == pytest.approx(
+        report["train_steps_per_s"] / report["overlap_bound_steps_per_s"], rel=1e-9)
     assert report["train_frames_per_s"] == pytest.approx(4 * report["train_steps_per_s"], rel=1e-6)
     # The fp32 figure is there exactly when bf16 was measured, to compare the two in one run.
     assert ("updates_per_s_fp32" in report) == (report["precision"] == "bf16")

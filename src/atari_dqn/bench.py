@@ -1,9 +1,16 @@
 """`atari-dqn bench`: speed and memory of each part alone, then of the whole training loop.
 
 All rates are measured in one process, one after another, so their ratios are meaningful even on
-a shared, noisy machine. `loop_efficiency` compares the full loop with what its parts predict at
-the agent's replay ratio: 1 / (1/env_steps_per_s + 1/(steps_per_update * updates_per_s)), with
-steps_per_update = update_period_steps / period_updates (4 for Nature DQN, 1 for DER).
+a shared, noisy machine. The loop is set against two bounds its parts give at the agent's replay
+ratio, with learner_steps_per_s = steps_per_update * updates_per_s and steps_per_update =
+update_period_steps / period_updates (4 for Nature DQN, 1 for DER):
+
+- serial, `predicted_train_steps_per_s` = 1 / (1/env_steps_per_s + 1/learner_steps_per_s): env
+  and learner one after the other; `loop_efficiency` is the loop's rate over it;
+- overlapped, `overlap_bound_steps_per_s` = min(env_steps_per_s, learner_steps_per_s): the env
+  stepping entirely while the learner updates; `loop_efficiency_overlap` is the loop over it.
+
+Acting and sampling are in neither bound, so a loop can only approach them.
 """
 
 from __future__ import annotations
@@ -151,9 +158,12 @@ def run_bench(game: str, *, device: torch.device, num_envs: int | None = None, s
     report["train_steps_per_s"] = train_steps_per_s(config, device, seconds)
 
     steps_per_update = config.update_period_steps / config.period_updates
-    predicted = 1.0 / (1.0 / report["env_steps_per_s"] + 1.0 / (steps_per_update * report["updates_per_s"]))
+    learner = steps_per_update * report["updates_per_s"]
+    predicted = 1.0 / (1.0 / report["env_steps_per_s"] + 1.0 / learner)
     report["predicted_train_steps_per_s"] = predicted
     report["loop_efficiency"] = report["train_steps_per_s"] / predicted
+    report["overlap_bound_steps_per_s"] = min(report["env_steps_per_s"], learner)
+    report["loop_efficiency_overlap"] = report["train_steps_per_s"] / report["overlap_bound_steps_per_s"]
     report["train_frames_per_s"] = report["train_steps_per_s"] * config.action_repeat_frames
     return report
 
@@ -163,7 +173,7 @@ def format_report(report: dict[str, Any]) -> str:
     lines = []
     for key, value in report.items():
         text = f"{value:,.1f}" if isinstance(value, float) else str(value)
-        if key == "loop_efficiency":
+        if key.startswith("loop_efficiency"):
             text = f"{value:.2f}"
         elif key == "sampler_share_of_update":
             text = f"{value:.1%}"
