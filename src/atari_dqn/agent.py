@@ -17,6 +17,12 @@ network (plain or dueling head, noisy or not) comes from `networks.build_network
 (and so the weights w) from the replay memory's sampler, n from the memory's returns. Nature's
 loss is summed over the minibatch, as DeepMind's released code did; the Adam agents' papers
 average it (`loss_reduction`).
+
+On a CUDA device the minibatch is staged (`staging.py`) into tensors that keep their addresses,
+and after `GRAPH_WARMUP_UPDATES` ordinary updates the whole update (forward, backward, optimizer
+step) is captured once as a CUDA graph and replayed from then on: one launch per update and no
+host sync (`cuda_graphs`; a noisy network or IQN draws random numbers in its update and runs
+eagerly). Every update, warm-up and captured, is a real one: the same numbers as eager mode.
 """
 
 from __future__ import annotations
@@ -32,7 +38,12 @@ from atari_dqn.config import Config
 from atari_dqn.networks import QNetwork, build_network
 from atari_dqn.optimizers import IMPLEMENTATION_KEYS, check_state, make_optimizer
 from atari_dqn.replay import Batch
+from atari_dqn.staging import MinibatchStage
 from atari_dqn.values import ValueHead
+
+# Eager updates on the staged tensors before the update is captured as a CUDA graph (they warm up
+# the kernels and the allocator, as torch's graph capture asks).
+GRAPH_WARMUP_UPDATES = 3
 
 
 @torch.no_grad()
@@ -60,6 +71,13 @@ def take(outputs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
     return outputs[torch.arange(len(actions), device=actions.device), actions]
 
 
+def captures_update(config: Config, network: QNetwork, device: torch.device | str) -> bool:
+    """Whether the update is replayed as a CUDA graph: on a CUDA device, with `cuda_graphs`, for a
+    network whose update draws no random numbers (no noisy layers, no IQN fractions)."""
+    return (torch.device(device).type == "cuda" and config.cuda_graphs and not network.noisy
+            and network.tau_embedding is None)
+
+
 class Learned(NamedTuple):
     """What one update reports, as tensors on the agent's device (nothing synced)."""
 
@@ -71,7 +89,10 @@ class Learned(NamedTuple):
 class Agent:
     """Online and target Q-networks, the optimizer, and the agent's own random generators."""
 
-    def __init__(self, num_actions: int, config: Config, device: torch.device) -> None:
+    def __init__(self, num_actions: int, config: Config, device: torch.device, *,
+                 staged: bool | None = None) -> None:
+        """`staged`: copy each minibatch into fixed tensors (default: on a CUDA device, where the update is
+        also captured as a CUDA graph when `config.cuda_graphs` allows); on the CPU it is for tests."""
         self.num_actions = num_actions
         self.device = device
         self.config = config
@@ -84,6 +105,12 @@ class Agent:
                                     for group in self.optimizer.param_groups]
         self.rng = np.random.default_rng([config.seed, 1])  # exploration
         self.generator = torch.Generator(device=device).manual_seed(config.seed + 7_919)  # noise
+        self.staged = device.type == "cuda" if staged is None else staged
+        self.capture = self.staged and captures_update(config, self.online, device)
+        self._stage: MinibatchStage | None = None
+        self._graph: Any = None  # torch.cuda.CUDAGraph, once captured
+        self._graph_out: Learned | None = None
+        self._eager_updates = 0
 
     # ----------------------------------------------------------------- acting
     def act(self, observations: np.ndarray, epsilon: float) -> np.ndarray:
@@ -93,9 +120,39 @@ class Agent:
     # ----------------------------------------------------------------- learning
     def learn(self, batch: Batch) -> Learned:
         """One gradient step on `batch`; returns the loss, the mean Q and the new priorities, unsynced."""
-        to = lambda a: torch.as_tensor(a, device=self.device)  # noqa: E731
-        states, next_states = to(batch.states), to(batch.next_states)
-        actions, returns, discounts = to(batch.actions), to(batch.returns), to(batch.discounts)
+        if not self.staged:  # the CPU: the batch's own arrays, as tensors that share their memory
+            fields = ("states", "actions", "returns", "discounts", "next_states", "weights")
+            return self._update({name: torch.as_tensor(getattr(batch, name), device=self.device)
+                                 for name in fields if getattr(batch, name) is not None})
+        if self._stage is None:
+            self._stage = MinibatchStage(len(batch.states), batch.states.shape[1:], self.device,
+                                         weighted=batch.weights is not None)
+        inputs = self._stage.put(batch)
+        if not self.capture:
+            return self._update(inputs)
+        if self._graph is not None:
+            self._graph.replay()
+            return self._graph_out
+        if self._eager_updates < GRAPH_WARMUP_UPDATES:  # on a side stream, as torch's capture asks
+            self._eager_updates += 1
+            side = torch.cuda.Stream(self.device)
+            side.wait_stream(torch.cuda.current_stream(self.device))
+            with torch.cuda.stream(side):
+                out = self._update(inputs)
+            torch.cuda.current_stream(self.device).wait_stream(side)
+            return out
+        self.optimizer.zero_grad(set_to_none=True)  # backward in the graph then makes its gradients
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph):
+            out = self._update(inputs, zero_grad=False)
+        graph.replay()  # capturing records the update; this runs it
+        self._graph, self._graph_out = graph, out
+        return out
+
+    def _update(self, inputs: dict[str, torch.Tensor], zero_grad: bool = True) -> Learned:
+        """The update of the module docstring on tensors already on the device."""
+        states, next_states, actions = inputs["states"], inputs["next_states"], inputs["actions"]
+        returns, discounts, weights = inputs["returns"], inputs["discounts"], inputs.get("weights")
         if self.online.noisy:  # fresh noise for this update, independent in the two networks
             self.online.reset_noise(self.generator)
             self.target.reset_noise(self.generator)
@@ -106,10 +163,11 @@ class Agent:
         with torch.no_grad():
             targets = self.targets(states, actions, returns, discounts, next_states)  # (B, M')
         per_sample = value.loss(predicted, targets, taus)
-        weighted = per_sample if batch.weights is None else to(batch.weights) * per_sample
+        weighted = per_sample if weights is None else weights * per_sample
         loss = weighted.sum() if self.config.loss_reduction == "sum" else weighted.mean()
 
-        self.optimizer.zero_grad(set_to_none=True)
+        if zero_grad:
+            self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if self.config.max_grad_norm > 0:
             torch.nn.utils.clip_grad_norm_(self.online.parameters(), self.config.max_grad_norm)
@@ -159,6 +217,7 @@ class Agent:
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        self._graph, self._graph_out, self._eager_updates = None, None, 0  # new optimizer tensors: capture anew
         self.online.load_state_dict(state["online"])
         self.target.load_state_dict(state["target"])
         self.optimizer.load_state_dict(copy.deepcopy(state["optimizer"]))  # never share tensors

@@ -137,6 +137,8 @@ class Config:
     # Numerics.
     precision: str = _f("auto", "network arithmetic: auto (bf16 on CPUs with AMX or AVX-512 BF16), fp32 or bf16",
                         choices=("auto", "fp32", "bf16"))
+    cuda_graphs: bool = _f(True, "on a CUDA device, replay each update as one captured CUDA graph (not for noisy "
+                                 "networks or IQN, whose updates draw random numbers)")
 
     # Logging and checkpoints.
     heldout_states: int = _f(500, "states of the random policy kept to track the average max-Q (Nature Fig. 2)", min=1, max=100_000)

@@ -139,9 +139,12 @@ IMPLEMENTATION_KEYS = ("fused", "foreach", "capturable", "differentiable")
 def make_optimizer(params: Iterable[torch.nn.Parameter], config) -> torch.optim.Optimizer:
     """The optimizer a run's config names: DeepMind's centered RMSProp (or plain RMSProp with
     `rmsprop_centered=False`), or Adam with its epsilon (the distributional agents' and M-DQN's)."""
+    params = list(params)
     if config.optimizer == "adam":
-        # fused: one pass over each parameter's tensors in place of a dozen (8x faster on CPU)
-        return torch.optim.Adam(params, lr=config.learning_rate, eps=config.adam_epsilon, fused=True)
+        # fused: one pass over each parameter's tensors in place of a dozen (8x faster on CPU);
+        # capturable on a GPU: its step count stays on the device, so a CUDA graph can replay the step
+        cuda = bool(params) and params[0].device.type == "cuda"
+        return torch.optim.Adam(params, lr=config.learning_rate, eps=config.adam_epsilon, fused=True, capturable=cuda)
     return DeepMindRMSprop(params, lr=config.learning_rate, gradient_momentum=config.rmsprop_gradient_momentum,
                            squared_gradient_momentum=config.rmsprop_squared_gradient_momentum,
                            min_squared_gradient=config.rmsprop_min_squared_gradient,
