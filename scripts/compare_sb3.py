@@ -90,7 +90,9 @@ def atari_dqn_rate(game: str, seconds: float, num_envs: int | None) -> float:
 
     from atari_dqn.bench import train_steps_per_s
     from atari_dqn.config import make_config
+    from atari_dqn.games import normalize_game
 
+    game = normalize_game(game)
     overrides = {"game": game} if num_envs is None else {"game": game, "num_envs": num_envs}
     return train_steps_per_s(make_config("nature", overrides), torch.device("cpu"), seconds,
                              warmup_steps=LEARNING_STARTS_STEPS)

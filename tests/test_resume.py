@@ -56,9 +56,11 @@ def without_timing(table):
     return [{k: v for k, v in r.items() if k != "frames_per_s"} for r in table]
 
 
-@pytest.mark.parametrize("game, precision", [("catch", "fp32"), ("catch", "bf16"), ("demon_attack", "auto")])
-def test_stopped_and_resumed_run_equals_an_uninterrupted_one_bit_for_bit(tmp_path, cpu, game, precision):
-    config = small_config(game, precision=precision)
+@pytest.mark.parametrize("game, precision, overlap", [("catch", "fp32", "off"), ("catch", "bf16", "off"),
+                                                     ("demon_attack", "auto", "off"), ("demon_attack", "fp32", "on")])
+def test_stopped_and_resumed_run_equals_an_uninterrupted_one_bit_for_bit(tmp_path, cpu, game, precision, overlap):
+    """Also with the envs stepping (ale-py's send/recv) while the learner updates."""
+    config = small_config(game, precision=precision, overlap_env=overlap)
     if precision == "bf16" and not cpu_has_bf16():  # emulated bf16 is slow: 40 updates on each side of the stop
         config = small_config(game, precision=precision, total_frames=4 * 1_010, replay_start_steps=690)
     straight = Trainer(config, tmp_path / "straight", cpu, progress=False, tensorboard=False)

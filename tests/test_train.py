@@ -74,6 +74,38 @@ def test_one_update_per_four_agent_steps_whatever_k(tmp_path, cpu, num_envs):
     assert syncs == list(range(50, result.updates + 1, 50))
 
 
+def test_overlapped_envs_make_the_same_updates_one_vector_step_later(tmp_path, cpu):
+    """overlap_env=on: the updates due after step t run while the envs make step t + 1, so the action
+    of step t + 1 is chosen before them; the updates themselves are the same, each from the memory
+    as it stood (steps up to t), and at a cut the count trails by one vector step's updates."""
+    config = catch_config(steps=1_200, num_envs=4, batch_size=4, replay_start_steps=100,
+                          update_period_steps=4, target_update_period_steps=200)
+    sampled_sizes = {}
+    for mode in ("off", "on"):
+        trainer = Trainer(config.replace(overlap_env=mode), tmp_path / mode, cpu, progress=False, tensorboard=False)
+        assert trainer.overlap_env == (mode == "on")
+        sizes = sampled_sizes[mode] = []
+        sample = trainer.replay.sample
+        trainer.replay.sample = lambda *a, **k: (sizes.append(int(trainer.replay.written.sum())), sample(*a, **k))[1]
+        events = []
+        for name in ("send", "recv", "step"):
+            method = getattr(trainer.env, name)
+            setattr(trainer.env, name, lambda *a, _m=method, _n=name: (events.append(_n), _m(*a))[1])
+        learn = trainer.agent.learn
+        trainer.agent.learn = lambda batch: (events.append("learn"), learn(batch))[1]
+        trainer.run(until_steps=600)
+        text = " ".join(events)
+        # on: the updates run between handing the envs their actions and collecting the step
+        assert "send learn recv" in text if mode == "on" else ("step learn" in text and "send" not in text)
+        k = trainer.num_envs
+        due = lambda steps: (steps - 100) // 4  # noqa: E731
+        assert trainer.counters.updates == (due(600) if mode == "off" else due(600 - k))
+    # every update sampled the memory at the size it had without the overlap: one fewer at the cut
+    off, on = sampled_sizes["off"], sampled_sizes["on"]
+    assert on == off[:-1] and len(on) > 100
+    assert Trainer(config, tmp_path / "cpu-auto", cpu, progress=False, tensorboard=False).overlap_env is False
+
+
 def test_period_updates_makes_several_updates_per_period(tmp_path, cpu):
     """A replay ratio above one update per agent step (SPR's two, say): period 1, 2 updates each."""
     config = catch_config(steps=600, num_envs=2, batch_size=4, replay_start_steps=100, update_period_steps=1,

@@ -137,6 +137,9 @@ class Config:
     # Numerics.
     precision: str = _f("auto", "network arithmetic: auto (bf16 on CPUs with AMX or AVX-512 BF16), fp32 or bf16",
                         choices=("auto", "fp32", "bf16"))
+    overlap_env: str = _f("auto", "step the envs while the learner makes the updates due so far (so each action is "
+                                  "chosen one vector step's updates early): auto (on a CUDA device only), on or off",
+                          choices=("auto", "on", "off"))
     cuda_graphs: bool = _f(True, "on a CUDA device, replay each update as one captured CUDA graph (not for noisy "
                                  "networks or IQN, whose updates draw random numbers)")
 

@@ -4,6 +4,7 @@ The interface (shared with the built-in toy game, `toy.CatchVectorEnv`):
 
     reset(seeds, mask=None) -> obs (K, history, 84, 84) uint8 newest frame last, info {"lives": (K,) int32}
     step(actions) -> obs, raw reward (K,) float32, terminated (K,) bool, truncated (K,) bool, info
+    send(actions); recv() -> what step(actions) returns: the step runs in between (ale-py's threads)
 
 `reset` with a boolean `mask` starts new episodes in those envs only, one seed each, and leaves
 the others as they are. The loops reset every env whose episode ended right after the step that
@@ -68,6 +69,10 @@ class VectorEnv(Protocol):
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
                                                  dict[str, np.ndarray]]: ...
 
+    def send(self, actions: np.ndarray) -> None: ...
+
+    def recv(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]]: ...
+
     def close(self) -> None: ...
 
 
@@ -102,6 +107,14 @@ class AtariEnv:
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
                                                  dict[str, np.ndarray]]:
         obs, reward, terminated, truncated, info = self._env.step(actions.astype(np.int32))
+        return obs, reward.astype(np.float32), terminated, truncated, {"lives": info["lives"]}
+
+    def send(self, actions: np.ndarray) -> None:
+        """Start a step in ale-py's threads and return at once; `recv` gives what `step` would have."""
+        self._env.send(actions.astype(np.int32))
+
+    def recv(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+        obs, reward, terminated, truncated, info = self._env.recv()
         return obs, reward.astype(np.float32), terminated, truncated, {"lives": info["lives"]}
 
     def close(self) -> None:

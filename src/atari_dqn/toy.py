@@ -163,6 +163,14 @@ class CatchVectorEnv:
             {"lives": self.balls_left.astype(np.int32)},
         )
 
+    def send(self, actions: np.ndarray) -> None:
+        """The Atari env's asynchronous half-step, for interface parity: the step itself runs in `recv`."""
+        self._sent = np.array(actions, copy=True)
+
+    def recv(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+        actions, self._sent = self._sent, None
+        return self.step(actions)
+
     def close(self) -> None:
         """Nothing to release; kept for interface parity with the Atari env."""
 

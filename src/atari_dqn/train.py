@@ -110,6 +110,9 @@ class Trainer:
                 raise UserError(f"{self.run_dir / name} is a symbolic link; atari-dqn does not write through "
                                 f"links (remove it, or start the run again with --force)")
         self.device = device
+        # on a GPU the CPU is free while the update runs, so the envs step then; on the CPU the
+        # learner already uses every core (measured: no gain on 2 cores), so they take turns
+        self.overlap_env = config.overlap_env == "on" or (config.overlap_env == "auto" and device.type == "cuda")
         check_memory(config)
         self.protocol = PROTOCOLS[config.protocol]
         self.env = env if env is not None else make_env(config, config.num_envs)
@@ -210,7 +213,7 @@ class Trainer:
         total_steps = -(-c.total_frames // c.action_repeat_frames)
         stop_steps = total_steps if until_steps is None else min(until_steps, total_steps)
         all_envs = np.arange(self.num_envs)
-        prioritized = replay.sampler.prioritized
+        overlap = self.overlap_env
         obs, lives, score, length, action_log = self.obs, self.lives, self.score, self.length, self.action_log
         progress = None
         if self.show_progress:
@@ -231,7 +234,12 @@ class Trainer:
                 if length.max() >= action_log.shape[1]:
                     action_log = self.action_log = np.pad(action_log, ((0, 0), (0, action_log.shape[1])))
                 action_log[all_envs, length] = actions
-                obs, reward, terminated, truncated, info = env.step(actions)
+                if overlap:  # the envs step in ale-py's threads while the learner works
+                    env.send(actions)
+                    self._learn_due()
+                    obs, reward, terminated, truncated, info = env.recv()
+                else:
+                    obs, reward, terminated, truncated, info = env.step(actions)
 
                 ended = terminated | truncated
                 life_lost = info["lives"] < lives
@@ -245,23 +253,8 @@ class Trainer:
                 if ended.any():
                     obs, lives = self._next_episodes(ended, score, length)
 
-                # Learning: as many updates as are due at the paper's replay ratio.
-                if n.steps >= n.learn_start_steps:
-                    if self.heldout is None:
-                        self.heldout = replay.sample(c.heldout_states).states
-                    periods = (n.steps - n.learn_start_steps) // c.update_period_steps
-                    due = n.learn_start_updates + periods * c.period_updates
-                    while n.updates < due:
-                        batch = replay.sample(c.batch_size, beta=priority_beta(c, n.steps) if prioritized else 1.0)
-                        loss, mean_q, priorities = agent.learn(batch)
-                        if prioritized:  # the one sync per update that prioritized replay needs
-                            replay.update_priorities(batch, priorities.cpu().numpy())
-                        self.loss_sum += loss
-                        self.q_sum += mean_q
-                        n.updates += 1
-                        if n.updates % c.target_update_period_updates == 0:
-                            agent.sync_target()
-
+                if not overlap:
+                    self._learn_due()
                 if n.steps >= next_log:
                     now = time.monotonic()
                     count = n.updates - self.logged_updates
@@ -301,6 +294,27 @@ class Trainer:
                 print(f"stopped by {stop.signal_name} at {self.frames:,} frames; checkpoint saved. "
                       f"Resume with: atari-dqn train --resume {self.run_dir}", flush=True)
         return TrainResult(self.frames, n.steps, n.updates, n.episodes, stopped, self.run_dir)
+
+    def _learn_due(self) -> None:
+        """As many updates as are due at the paper's replay ratio for the agent steps stored so far."""
+        c, n, replay, agent = self.config, self.counters, self.replay, self.agent
+        if n.steps < n.learn_start_steps:
+            return
+        prioritized = replay.sampler.prioritized
+        if self.heldout is None:
+            self.heldout = replay.sample(c.heldout_states).states
+        periods = (n.steps - n.learn_start_steps) // c.update_period_steps
+        due = n.learn_start_updates + periods * c.period_updates
+        while n.updates < due:
+            batch = replay.sample(c.batch_size, beta=priority_beta(c, n.steps) if prioritized else 1.0)
+            loss, mean_q, priorities = agent.learn(batch)
+            if prioritized:  # the one sync per update that prioritized replay needs
+                replay.update_priorities(batch, priorities.cpu().numpy())
+            self.loss_sum += loss
+            self.q_sum += mean_q
+            n.updates += 1
+            if n.updates % c.target_update_period_updates == 0:
+                agent.sync_target()
 
     def _next_episodes(self, ended: np.ndarray, score: np.ndarray, length: np.ndarray
                        ) -> tuple[np.ndarray, np.ndarray]:
