@@ -100,7 +100,7 @@ def test_captured_cuda_update_matches_the_cpu_in_float32(preset):
     gpu = Agent(6, config, torch.device("cuda"))
     assert gpu.capture
     want, got = run(cpu, data), run(gpu, data)
-    assert gpu._graph is not None, "the update was captured after its warm-up"
+    assert gpu.captured, "the update was captured after its warm-up"
     for (loss_a, q_a, p_a), (loss_b, q_b, p_b) in zip(want, got):
         assert loss_b == pytest.approx(loss_a, rel=1e-3, abs=1e-5)
         assert q_b == pytest.approx(q_a, rel=1e-3, abs=1e-5)

@@ -198,6 +198,11 @@ class Agent:
         return value.bootstrap(take(next_out, next_q.argmax(dim=1)), returns, discounts)
 
     @property
+    def captured(self) -> bool:
+        """Whether the update is now replayed as a captured CUDA graph."""
+        return self._graph is not None
+
+    @property
     def value(self) -> ValueHead:
         """The value head (values.py) both networks share."""
         return self.online.value

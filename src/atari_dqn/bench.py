@@ -34,15 +34,22 @@ from atari_dqn.samplers import PrioritizedSampler
 BENCH_BATCH = 32
 
 
-def _rate(fn: Callable[[], int], seconds: float, warmup: int = 3) -> float:
-    """Calls of `fn` per second (each call returns how many units it did), over about `seconds`."""
+def _rate(fn: Callable[[], int], seconds: float, warmup: int = 3,
+          sync: Callable[[], None] | None = None) -> float:
+    """Calls of `fn` per second (each call returns how many units it did), over about `seconds`;
+    `sync` waits for queued device work (a CUDA update returns before the GPU has done it)."""
     for _ in range(warmup):
         fn()
+    if sync is not None:
+        sync()
     done, start = 0, time.perf_counter()
     while True:
         done += fn()
         elapsed = time.perf_counter() - start
         if elapsed >= seconds:
+            if sync is not None:
+                sync()
+                elapsed = time.perf_counter() - start
             return done / elapsed
 
 
@@ -143,10 +150,13 @@ def run_bench(game: str, *, device: torch.device, num_envs: int | None = None, s
     agent = Agent(num_actions, config, device)
     batch = replay.sample(BENCH_BATCH)
     report["precision"] = "bf16" if agent.online.bf16 else "fp32"
-    report["updates_per_s"] = _rate(lambda: (agent.learn(batch), 1)[1], seconds)
+    sync = torch.cuda.synchronize if device.type == "cuda" else None
+    report["updates_per_s"] = _rate(lambda: (agent.learn(batch), 1)[1], seconds, warmup=8, sync=sync)
+    if agent.capture:  # a CUDA device: was the update replayed as one CUDA graph?
+        report["update_captured"] = agent.captured
     if agent.online.bf16:  # the same update in float32, for the speed-up ratio within this run
         fp32 = Agent(num_actions, config.replace(precision="fp32"), device)
-        report["updates_per_s_fp32"] = _rate(lambda: (fp32.learn(batch), 1)[1], seconds)
+        report["updates_per_s_fp32"] = _rate(lambda: (fp32.learn(batch), 1)[1], seconds, warmup=8, sync=sync)
         del fp32
     observations = batch.states[:1].repeat(k, axis=0)
     report["act_us"] = 1e6 / _rate(lambda: (agent.act(observations, 0.0), 1)[1], seconds / 2)
