@@ -54,11 +54,13 @@ class ConvTorso(nn.Module):
             modules += [nn.Conv2d(channels, out_channels, kernel_size=kernel, stride=stride), nn.ReLU()]
             channels = out_channels
         self.convs = nn.Sequential(*modules, nn.Flatten())
+        self.memory_format = torch.contiguous_format  # channels_last: set by QNetwork with the weights'
         with torch.no_grad():
             self.out_features = self.convs(torch.zeros(1, history_frames, *frame_shape)).shape[1]
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
-        return self.convs(frames.to(torch.float32).div_(255.0))  # in place: one float copy, not two
+        # one copy into float32 in the weights' layout, then scaled in place
+        return self.convs(frames.to(torch.float32, memory_format=self.memory_format).div_(255.0))
 
 
 class NatureTorso(ConvTorso):
@@ -220,6 +222,7 @@ class QNetwork(nn.Module):
         self.eval_noise = True  # noisy layers keep their noise in eval mode (build_network: config.noisy_eval)
         if self.channels_last:
             self.torso.to(memory_format=torch.channels_last)
+            self.torso.memory_format = torch.channels_last
 
     @property
     def noisy(self) -> bool:
@@ -243,8 +246,6 @@ class QNetwork(nn.Module):
     def features(self, frames: torch.Tensor, taus: torch.Tensor | None = None) -> torch.Tensor:
         """The last hidden layer (B, 512; dueling: B, 1024; IQN: B * T rows) in float32: what the
         output layer reads."""
-        if self.channels_last:
-            frames = frames.contiguous(memory_format=torch.channels_last)
         if not self.bf16:
             return self._hidden(self.torso(frames), taus)
         with torch.autocast(frames.device.type, dtype=torch.bfloat16):
