@@ -115,6 +115,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="start afresh even if the run directory exists")
     p.add_argument("--no-progress", action="store_true", help="no progress bar or progress lines")
 
+    p = sub.add_parser("sweep", help="train and evaluate games x agents x seeds on Ray, then one report",
+                       epilog="Each run is an ordinary run directory SWEEP_DIR/GAME-AGENT-seedN; run the same command "
+                              "again (or --resume SWEEP_DIR) to continue a stopped sweep, skipping finished runs.")
+    p.add_argument("--games", help="comma-separated games, e.g. Breakout,Pong")
+    p.add_argument("--suite", choices=("atari5", "atari100k", "atari57"),
+                   help="a named set of games (atari100k also trains under its protocol)")
+    p.add_argument("--agents", default="nature", help="comma-separated agents (default nature)")
+    p.add_argument("--seeds", default="0", help="seeds: 0-4, 0,2,5 or 3 (default 0)")
+    p.add_argument("--frames", type=_frame_count, help="training length of every run in emulator frames")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a setting in every run (repeatable)")
+    p.add_argument("--out", type=Path, help="the sweep's directory (SWEEP_DIR)")
+    p.add_argument("--resume", type=Path, metavar="SWEEP_DIR", help="continue the sweep in SWEEP_DIR")
+    p.add_argument("--ray", metavar="ADDRESS",
+                   help="an existing Ray cluster (host:port, or auto: the one Ray finds); default: Ray in this process")
+    p.add_argument("--cpus-per-run", type=float, default=1.0, help="CPUs each run asks Ray for (default 1)")
+    p.add_argument("--gpus-per-run", type=float, default=0.0, help="GPUs each run asks Ray for (default 0)")
+    p.add_argument("--max-parallel", type=_positive_count, help="at most this many runs at once (default: what the "
+                                                                "cluster's CPUs allow)")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default=None,
+                   help="where each run's networks run (default: cuda when --gpus-per-run > 0, else cpu)")
+
     p = sub.add_parser("eval", help="evaluate a trained agent")
     p.add_argument("run", type=Path, help="a run directory, one checkpoint folder, or a model file (.safetensors)")
     p.add_argument("--episodes", type=_positive_count, help="default: the run's preset (nature 30, report 10)")
@@ -348,6 +370,41 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from atari_dqn import sweep
+    from atari_dqn.config import parse_overrides
+
+    if args.ray is not None:
+        sweep.check_address(args.ray)
+    if args.resume is not None:
+        if args.games or args.suite or args.out:
+            raise UserError("--resume SWEEP_DIR takes the sweep's runs from its sweep.json; give no --games, "
+                            "--suite or --out with it")
+        out = args.resume
+        specs = sweep.load_spec(out)
+    else:
+        if args.out is None:
+            raise UserError("give the sweep's directory with --out SWEEP_DIR")
+        if bool(args.games) == bool(args.suite):
+            raise UserError("give the games with either --games or --suite")
+        games = sweep.suite_games(args.suite) if args.suite else [g for g in args.games.split(",") if g.strip()]
+        device = args.device or ("cuda" if args.gpus_per_run > 0 else "cpu")
+        out = args.out
+        specs = sweep.plan(out, games, [a.strip() for a in args.agents.split(",") if a.strip()],
+                           sweep.parse_seeds(args.seeds), frames=args.frames,
+                           overrides=parse_overrides(args.overrides), device=device, suite=args.suite)
+        sweep.save_spec(out, specs)
+    print(f"sweep of {len(specs)} runs into {out}", flush=True)
+    result = sweep.run_sweep(specs, out, ray_address=args.ray, cpus_per_run=args.cpus_per_run,
+                             gpus_per_run=args.gpus_per_run, max_parallel=args.max_parallel,
+                             log=lambda line: print(line, flush=True))
+    for line in sweep.summary_lines(result):
+        print(line)
+    if result.stopped:
+        return 130
+    return 1 if result.failed else 0
+
+
 def cmd_settings(args: argparse.Namespace) -> int:
     from atari_dqn.config import PRESETS, settings_listing
 
@@ -392,7 +449,7 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = {"train": cmd_train, "eval": cmd_eval, "plot": cmd_plot, "inspect": cmd_inspect, "report": cmd_report, "games": cmd_games, "settings": cmd_settings, "agents": cmd_agents,
+COMMANDS = {"train": cmd_train, "eval": cmd_eval, "plot": cmd_plot, "inspect": cmd_inspect, "report": cmd_report, "sweep": cmd_sweep, "games": cmd_games, "settings": cmd_settings, "agents": cmd_agents,
             "bench": cmd_bench, "export": cmd_export}
 
 

@@ -1,0 +1,179 @@
+"""`atari-dqn sweep` (atari_dqn.sweep): games x agents x seeds through real Ray on this machine.
+
+Catch runs of 500 agent steps keep each Ray sweep to seconds of training; Ray's own start costs
+a few seconds more. Every test stops the Ray processes it started.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from atari_dqn import sweep
+from atari_dqn.checkpoint import load_run_checkpoint
+from atari_dqn.cli import main
+from atari_dqn.errors import UserError
+
+ray = pytest.importorskip("ray", reason="ray is installed by `make test` (the test extra)")
+
+SMALL = dict(replay_capacity_steps=2_000, replay_start_steps=100, eval_period_frames=0, heldout_states=20,
+             eval_episodes=3, log_period_steps=100, checkpoint_period_frames=10**9)
+SMALL_ARGS = [arg for key, value in SMALL.items() for arg in ("--set", f"{key}={value}")]
+
+
+def small_specs(out: Path, agents=("nature", "double"), seeds=(0, 1), frames=2_000, **extra) -> list[sweep.RunSpec]:
+    return sweep.plan(out, ["catch"], list(agents), list(seeds), frames=frames, overrides={**SMALL, **extra})
+
+
+# ----------------------------------------------------------------- the command line
+def test_seed_ranges_and_suites():
+    assert sweep.parse_seeds("0-4") == [0, 1, 2, 3, 4]
+    assert sweep.parse_seeds("5,0,2-3") == [0, 2, 3, 5]
+    for bad in ("", "a", "3-1", "-2", "1,,x"):
+        with pytest.raises(UserError):
+            sweep.parse_seeds(bad)
+    assert sweep.suite_games("atari5") == ["battle_zone", "double_dunk", "name_this_game", "phoenix", "qbert"]
+    assert len(sweep.suite_games("atari100k")) == 26 and "demon_attack" in sweep.suite_games("atari100k")
+    assert len(set(sweep.suite_games("atari57"))) == 57 and "montezuma_revenge" in sweep.suite_games("atari57")
+    specs = sweep.plan(Path("/tmp/x"), ["Pong"], ["nature"], [0], suite="atari100k")
+    assert specs[0].overrides["protocol"] == "atari100k"
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--games", "NoSuchGame", "--agents", "nature"], "NoSuchGame"),
+    (["--games", "Pong", "--agents", "nature,nosuch"], "unknown agent 'nosuch'"),
+    (["--games", "Pong", "--seeds", "1-x"], "--seeds"),
+    (["--games", "Pong", "--set", "no_such_key=1"], "no_such_key"),
+    (["--games", "Pong", "--suite", "atari5"], "either --games or --suite"),
+    (["--games", "Pong", "--ray", "127.0.0.1:9"], "cannot start or reach Ray"),
+])
+def test_bad_input_is_one_line_before_anything_starts(tmp_path, capsys, args, message):
+    code = main(["sweep", "--out", str(tmp_path / "s"), "--frames", "400", *args])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and message in err, err
+    assert not any(p.is_dir() for p in (tmp_path / "s").glob("*")), "no run was started"
+
+
+def test_another_sweep_in_the_same_directory_is_refused(tmp_path):
+    sweep.save_spec(tmp_path, small_specs(tmp_path))
+    sweep.save_spec(tmp_path, small_specs(tmp_path))  # the same sweep: fine (a restart)
+    with pytest.raises(UserError, match="another sweep"):
+        sweep.save_spec(tmp_path, small_specs(tmp_path, seeds=(0, 1, 2)))
+
+
+# ----------------------------------------------------------------- real Ray
+def test_a_sweep_through_in_process_ray_writes_every_run_and_one_report(tmp_path, capsys):
+    out = tmp_path / "sweep"
+    code = main(["sweep", "--games", "catch", "--agents", "nature,double", "--seeds", "0-1", "--frames", "2000",
+                 *SMALL_ARGS, "--out", str(out), "--max-parallel", "2"])
+    printed = capsys.readouterr().out
+    assert code == 0, printed
+    assert "4 runs done" in printed and "sweep: 4/4 done" in printed
+    names = sorted(p.name for p in out.iterdir() if p.is_dir() and p.name != "report")
+    assert names == ["catch-double-seed0", "catch-double-seed1", "catch-nature-seed0", "catch-nature-seed1"]
+    by_hand = {}
+    for name in names:
+        run = out / name
+        for required in ("config.json", "train.csv", "episodes.csv", "model.safetensors", sweep.DONE_FILE):
+            assert (run / required).exists(), (name, required)
+        state, _, _ = load_run_checkpoint(run)
+        assert state["counters"]["steps"] * 4 == 2_000
+        (evaluation,) = run.glob("eval-nature-*.json")
+        by_hand[name] = json.loads(evaluation.read_text())["mean"]
+        assert json.loads((run / sweep.DONE_FILE).read_text())["score"] == by_hand[name]
+    page = (out / "report" / "index.html").read_text()
+    table = page[page.index("<h2>Across games</h2>"):]
+    for name, score in by_hand.items():  # the report's table: each run's final score, as its eval file has it
+        row = table[table.index(f"<td>{name}</td>"):]
+        assert row.split("</tr>")[0].count(f"<td>{score:.1f}</td>") == 1, name
+
+    # The driver again, with the same command: every run is finished, none is redone.
+    before = {name: (out / name / "model.safetensors").stat().st_mtime_ns for name in names}
+    code = main(["sweep", "--resume", str(out)])
+    assert code == 0 and "4 of 4 runs already finished" in capsys.readouterr().out
+    assert {name: (out / name / "model.safetensors").stat().st_mtime_ns for name in names} == before
+
+
+def test_a_run_that_fails_for_its_own_reason_is_marked_and_the_others_go_on(tmp_path):
+    specs = small_specs(tmp_path, agents=("nature",), seeds=(0, 1))
+    broken = sweep.RunSpec(**{**specs[1].__dict__, "overrides": {**specs[1].overrides, "learning_rate": 1e30}})
+    result = sweep.run_sweep([specs[0], broken], tmp_path, report=False, log=lambda line: None)
+    assert [o["run"] for o in result.done] == ["catch-nature-seed0"]
+    (failed,) = result.failed
+    assert failed["run"] == "catch-nature-seed1" and "NaN" in failed["reason"] and "\n" not in failed["reason"]
+
+
+def test_a_killed_worker_is_retried_and_resumes_to_the_uninterrupted_runs_numbers(tmp_path):
+    """SIGKILL of the task's process after its first checkpoint: Ray reruns the task, which resumes
+    from that checkpoint; the run ends with the counters and weights of a run never interrupted."""
+    (spec,) = small_specs(tmp_path / "killed", agents=("nature",), seeds=(0,), frames=4_000,
+                          checkpoint_period_frames=1_600)
+    (reference,) = small_specs(tmp_path / "straight", agents=("nature",), seeds=(0,), frames=4_000,
+                               checkpoint_period_frames=1_600)
+    assert sweep.run_one(reference)["status"] == "done"
+    run_dir = Path(spec.run_dir)
+    killed = []
+
+    def kill_after_first_checkpoint() -> None:
+        deadline = time.monotonic() + 240
+        while time.monotonic() < deadline and not killed:
+            attempts = run_dir / sweep.ATTEMPTS_FILE
+            if list((run_dir / "checkpoints").glob("*/COMPLETE")) and attempts.exists():
+                pid = json.loads(attempts.read_text().splitlines()[0])["pid"]
+                os.kill(pid, signal.SIGKILL)
+                killed.append(pid)
+            time.sleep(0.05)
+
+    killer = threading.Thread(target=kill_after_first_checkpoint)
+    killer.start()
+    result = sweep.run_sweep([spec], tmp_path / "killed", report=False, log=lambda line: None)
+    killer.join()
+    assert killed, "the run finished before it could be killed"
+    assert [o["status"] for o in result.done] == ["done"], result
+    attempts = [json.loads(line) for line in (run_dir / sweep.ATTEMPTS_FILE).read_text().splitlines()]
+    assert len(attempts) == 2 and attempts[1]["resumed_from_frames"] >= 1_600 and attempts[1]["pid"] != killed[0]
+    assert result.done[0]["frames_redone"] == attempts[1]["frames_redone"]
+    ours, _, _ = load_run_checkpoint(run_dir)
+    theirs, _, _ = load_run_checkpoint(Path(reference.run_dir))
+    assert ours["counters"] == theirs["counters"]
+    for key, value in ours["agent"]["online"].items():
+        assert torch.equal(value, theirs["agent"]["online"][key]), key
+
+
+def test_a_sweep_on_a_ray_cluster_started_apart(tmp_path):
+    """`ray start --head` on 127.0.0.1 with 2 CPUs, the sweep pointed at its address, then `ray stop`."""
+    ray_bin = Path(sys.executable).parent / "ray"
+    port = 46_379 + os.getpid() % 1000
+    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
+    temp = tmp_path / "ray"  # this cluster's own session files, so that `ray stop` below stops only it
+    start = subprocess.run([str(ray_bin), "start", "--head", "--node-ip-address", "127.0.0.1", "--port", str(port),
+                            "--num-cpus", "2", "--include-dashboard", "false", "--temp-dir", str(temp)],
+                           capture_output=True, text=True, env=env, timeout=120)
+    try:
+        assert start.returncode == 0, start.stderr[-2000:]
+        specs = small_specs(tmp_path / "sweep", agents=("nature",), seeds=(0, 1))
+        result = sweep.run_sweep(specs, tmp_path / "sweep", ray_address=f"127.0.0.1:{port}", report=False,
+                                 log=lambda line: None)
+        assert sorted(o["run"] for o in result.done) == ["catch-nature-seed0", "catch-nature-seed1"]
+    finally:  # not `ray stop`, which would stop every Ray on the machine (another test's too)
+        stop_processes_mentioning(str(temp))
+
+
+def stop_processes_mentioning(text: str) -> None:
+    """SIGKILL every process whose command line holds `text` (the cluster's own temp directory)."""
+    for proc in Path("/proc").iterdir():
+        if proc.name.isdigit():
+            try:
+                if text in (proc / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace"):
+                    os.kill(int(proc.name), signal.SIGKILL)
+            except (OSError, ProcessLookupError):
+                pass
