@@ -19,7 +19,7 @@ import pytest
 import torch
 
 from atari_dqn import sweep
-from atari_dqn.checkpoint import load_run_checkpoint
+from atari_dqn.checkpoint import complete_checkpoints, load_run_checkpoint
 from atari_dqn.cli import main
 from atari_dqn.errors import UserError
 
@@ -109,7 +109,8 @@ def test_a_run_that_fails_for_its_own_reason_is_marked_and_the_others_go_on(tmp_
     result = sweep.run_sweep([specs[0], broken], tmp_path, report=False, log=lambda line: None)
     assert [o["run"] for o in result.done] == ["catch-nature-seed0"]
     (failed,) = result.failed
-    assert failed["run"] == "catch-nature-seed1" and "NaN" in failed["reason"] and "\n" not in failed["reason"]
+    assert failed["run"] == "catch-nature-seed1" and "learning_rate" in failed["reason"]
+    assert "\n" not in failed["reason"] and not (tmp_path / "catch-nature-seed1" / sweep.DONE_FILE).exists()
 
 
 def test_a_killed_worker_is_retried_and_resumes_to_the_uninterrupted_runs_numbers(tmp_path):
@@ -127,7 +128,7 @@ def test_a_killed_worker_is_retried_and_resumes_to_the_uninterrupted_runs_number
         deadline = time.monotonic() + 240
         while time.monotonic() < deadline and not killed:
             attempts = run_dir / sweep.ATTEMPTS_FILE
-            if list((run_dir / "checkpoints").glob("*/COMPLETE")) and attempts.exists():
+            if complete_checkpoints(run_dir) and attempts.exists():
                 pid = json.loads(attempts.read_text().splitlines()[0])["pid"]
                 os.kill(pid, signal.SIGKILL)
                 killed.append(pid)
@@ -154,7 +155,9 @@ def test_a_sweep_on_a_ray_cluster_started_apart(tmp_path):
     ray_bin = Path(sys.executable).parent / "ray"
     port = 46_379 + os.getpid() % 1000
     env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
-    temp = tmp_path / "ray"  # this cluster's own session files, so that `ray stop` below stops only it
+    # this cluster's own session files (a short path: Ray's socket paths must fit 107 bytes), which
+    # name its processes, so that the end of the test stops them and no other test's Ray
+    temp = Path(f"/tmp/adqn-ray-{os.getpid()}")
     start = subprocess.run([str(ray_bin), "start", "--head", "--node-ip-address", "127.0.0.1", "--port", str(port),
                             "--num-cpus", "2", "--include-dashboard", "false", "--temp-dir", str(temp)],
                            capture_output=True, text=True, env=env, timeout=120)
@@ -166,12 +169,13 @@ def test_a_sweep_on_a_ray_cluster_started_apart(tmp_path):
         assert sorted(o["run"] for o in result.done) == ["catch-nature-seed0", "catch-nature-seed1"]
     finally:  # not `ray stop`, which would stop every Ray on the machine (another test's too)
         stop_processes_mentioning(str(temp))
+        subprocess.run(["rm", "-rf", str(temp)])
 
 
 def stop_processes_mentioning(text: str) -> None:
     """SIGKILL every process whose command line holds `text` (the cluster's own temp directory)."""
     for proc in Path("/proc").iterdir():
-        if proc.name.isdigit():
+        if proc.name.isdigit() and int(proc.name) != os.getpid():
             try:
                 if text in (proc / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace"):
                     os.kill(int(proc.name), signal.SIGKILL)
