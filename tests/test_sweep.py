@@ -181,3 +181,29 @@ def stop_processes_mentioning(text: str) -> None:
                     os.kill(int(proc.name), signal.SIGKILL)
             except (OSError, ProcessLookupError):
                 pass
+
+
+def test_stopping_the_driver_checkpoints_the_running_run_and_the_same_command_finishes_it(tmp_path):
+    """SIGTERM (as Ctrl-C) on the driver: the running run stops with a checkpoint short of its end;
+    `--resume` then finishes it from there."""
+    out = tmp_path / "sweep"
+    args = [sys.executable, "-c", "import sys; from atari_dqn.cli import main; sys.exit(main(sys.argv[1:]))",
+            "sweep", "--games", "catch", "--agents", "nature", "--seeds", "0", "--frames", "12000", *SMALL_ARGS,
+            "--out", str(out)]
+    driver = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    run_dir = out / "catch-nature-seed0"
+    deadline = time.monotonic() + 180
+    while time.monotonic() < deadline and sweep._last_logged_frames(run_dir) < 1_200:
+        time.sleep(0.2)
+    driver.send_signal(signal.SIGTERM)
+    printed = driver.communicate(timeout=180)[0]
+    assert driver.returncode == 130, printed
+    assert "every running run saves a checkpoint" in printed and "1 stopped" in printed
+    state, _, _ = load_run_checkpoint(run_dir)
+    stopped_at = state["counters"]["steps"] * 4
+    assert 1_200 <= stopped_at < 12_000 and not (run_dir / sweep.DONE_FILE).exists()
+    resumed = subprocess.run(args[:3] + ["sweep", "--resume", str(out)], capture_output=True, text=True, timeout=300)
+    assert resumed.returncode == 0, resumed.stdout + resumed.stderr
+    attempts = [json.loads(line) for line in (run_dir / sweep.ATTEMPTS_FILE).read_text().splitlines()]
+    assert attempts[-1]["resumed_from_frames"] == stopped_at
+    assert json.loads((run_dir / sweep.DONE_FILE).read_text())["frames"] == 12_000

@@ -144,6 +144,8 @@ def run_one(spec: RunSpec, stop: Any = None) -> dict[str, Any]:
     from atari_dqn import api, checkpoint, cli
 
     run_dir = Path(spec.run_dir)
+    # Ray's workers block SIGINT; the training loop's stop-with-a-checkpoint needs it delivered
+    blocked = signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
     watcher = _StopWatcher(stop) if stop is not None else None
     try:
         values = {**spec.overrides, "game": spec.game, "seed": spec.seed}
@@ -183,6 +185,7 @@ def run_one(spec: RunSpec, stop: Any = None) -> dict[str, Any]:
     finally:
         if watcher is not None:
             watcher.close()
+        signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
 
 
 def _one_line(text: str) -> str:
@@ -318,6 +321,8 @@ def run_sweep(specs: list[RunSpec], out: Path, *, ray_address: str | None = None
     stopped: list[dict[str, Any]] = []
     if todo:
         _init_ray(ray_address, None)
+        previous = signal.signal(signal.SIGTERM, _interrupt) if threading.current_thread() is threading.main_thread() \
+            else None
         try:
             flag = ray.remote(num_cpus=0)(StopFlag).remote()
             task = ray.remote(max_retries=TASK_RETRIES, retry_exceptions=False)(run_one)
@@ -351,6 +356,8 @@ def run_sweep(specs: list[RunSpec], out: Path, *, ray_address: str | None = None
                 return SweepResult(done, failed, stopped, skipped, None, time.monotonic() - start)
         finally:
             ray.shutdown()
+            if previous is not None:
+                signal.signal(signal.SIGTERM, previous)
     page = None
     finished = [Path(s.run_dir) for s in specs if (Path(s.run_dir) / DONE_FILE).exists()]
     if report and finished:
@@ -359,6 +366,11 @@ def run_sweep(specs: list[RunSpec], out: Path, *, ray_address: str | None = None
 
         page = write_report([load_run(p) for p in finished], out / "report", warn=lambda m: log(f"report: {m}"))
     return SweepResult(done, failed, stopped, skipped, page, time.monotonic() - start)
+
+
+def _interrupt(signum: int, frame: Any) -> None:
+    """SIGTERM on the driver stops the sweep as Ctrl-C does."""
+    raise KeyboardInterrupt
 
 
 def _outcome(ray: Any, ref: Any, spec: RunSpec) -> dict[str, Any]:
