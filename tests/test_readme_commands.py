@@ -70,6 +70,18 @@ class Session:
         self.log: list[str] = []
 
     def tool(self, args: list[str], expect_error: str | None = None) -> None:
+        if args[0] == "sweep" and expect_error is None:  # hours of training: the command is checked, not run
+            from atari_dqn import sweep
+            from atari_dqn.cli import build_parser
+            from atari_dqn.config import parse_overrides
+
+            parsed = build_parser().parse_args(args)
+            games = sweep.suite_games(parsed.suite) if parsed.suite else parsed.games.split(",")
+            specs = sweep.plan(self.cwd / parsed.out, games, parsed.agents.split(","), sweep.parse_seeds(parsed.seeds),
+                               frames=parsed.frames, overrides=parse_overrides(parsed.overrides), suite=parsed.suite)
+            assert specs, args
+            self.log.append(f"atari-dqn {shlex.join(args)} -> planned {len(specs)} runs (not run)")
+            return
         args = self._budget(args)
         proc = subprocess.run([sys.executable, "-m", "atari_dqn.cli", *args], cwd=self.cwd, env=self.env,
                               capture_output=True, text=True, timeout=600)
