@@ -386,6 +386,8 @@ def _progress_line(specs: list[RunSpec], done: list, failed: list, running: dict
     (from their train.csv), and the time left at that rate."""
     import csv
 
+    from atari_dqn.config import make_config
+
     fps, left_frames = 0.0, 0
     for spec in running.values():
         path = Path(spec.run_dir) / "train.csv"
@@ -395,8 +397,6 @@ def _progress_line(specs: list[RunSpec], done: list, failed: list, running: dict
             if rows:
                 fps += float(rows[-1]["frames_per_s"] or 0)
     for spec in list(running.values()) + queue:
-        from atari_dqn.config import make_config
-
         total = spec.frames or make_config(spec.agent, {"game": spec.game, **spec.overrides}).total_frames
         left_frames += max(0, total - _last_logged_frames(Path(spec.run_dir)))
     left = f"{left_frames / fps / 60:.0f} min left at that rate" if fps > 0 else "time left: not yet known"
