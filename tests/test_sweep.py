@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from atari_dqn import sweep
+from atari_dqn import runstore, sweep
 from atari_dqn.checkpoint import complete_checkpoints, load_run_checkpoint
 from atari_dqn.cli import main
 from atari_dqn.errors import UserError
@@ -78,6 +78,7 @@ def test_a_sweep_through_in_process_ray_writes_every_run_and_one_report(tmp_path
     printed = capsys.readouterr().out
     assert code == 0, printed
     assert "4 runs done" in printed and "sweep: 4/4 done" in printed
+    assert not (out / runstore.TOKEN_FILE).exists(), "one machine: the runs write into SWEEP_DIR themselves"
     names = sorted(p.name for p in out.iterdir() if p.is_dir() and p.name != "report")
     assert names == ["catch-double-seed0", "catch-double-seed1", "catch-nature-seed0", "catch-nature-seed1"]
     by_hand = {}
@@ -113,30 +114,49 @@ def test_a_run_that_fails_for_its_own_reason_is_marked_and_the_others_go_on(tmp_
     assert "\n" not in failed["reason"] and not (tmp_path / "catch-nature-seed1" / sweep.DONE_FILE).exists()
 
 
-def test_a_killed_worker_is_retried_and_resumes_to_the_uninterrupted_runs_numbers(tmp_path):
-    """SIGKILL of the task's process after its first checkpoint: Ray reruns the task, which resumes
-    from that checkpoint; the run ends with the counters and weights of a run never interrupted."""
-    (spec,) = small_specs(tmp_path / "killed", agents=("nature",), seeds=(0,), frames=4_000,
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory) -> Path:
+    """The killed run's spec, trained straight through (outside Ray)."""
+    (spec,) = small_specs(tmp_path_factory.mktemp("straight"), agents=("nature",), seeds=(0,), frames=4_800,
                           checkpoint_period_frames=1_600)
-    (reference,) = small_specs(tmp_path / "straight", agents=("nature",), seeds=(0,), frames=4_000,
-                               checkpoint_period_frames=1_600)
-    assert sweep.run_one(reference)["status"] == "done"
-    run_dir = Path(spec.run_dir)
+    assert sweep.run_one(spec)["status"] == "done"
+    return Path(spec.run_dir)
+
+
+@pytest.mark.parametrize("files", ["shared", "ray"])
+def test_a_killed_worker_is_retried_and_resumes_to_the_uninterrupted_runs_numbers(tmp_path, files, uninterrupted):
+    """SIGKILL of the task's process after its first checkpoint: Ray reruns the task, which resumes
+    from that checkpoint; the run ends with the counters and weights of a run never interrupted.
+    With the files sent through Ray, the node's scratch directory is taken away with the process (a
+    lost node and its disk): the retry fetches the checkpoint the driver received, and the driver's
+    SWEEP_DIR ends with the same run."""
+    out = tmp_path / "killed"
+    (spec,) = small_specs(out, agents=("nature",), seeds=(0,), frames=4_800, checkpoint_period_frames=1_600)
+    run_dir, scratch = Path(spec.run_dir), tmp_path / "node"
     killed = []
+
+    def node_dir() -> Path:
+        if files == "shared":
+            return run_dir
+        token = out / runstore.TOKEN_FILE
+        return runstore.node_run_dir(str(scratch), token.read_text().strip(), spec.name) if token.exists() else None
 
     def kill_after_first_checkpoint() -> None:
         deadline = time.monotonic() + 240
         while time.monotonic() < deadline and not killed:
-            attempts = run_dir / sweep.ATTEMPTS_FILE
-            if complete_checkpoints(run_dir) and attempts.exists():
+            where = node_dir()
+            attempts = where / sweep.ATTEMPTS_FILE if where else None
+            if complete_checkpoints(run_dir) and attempts and attempts.exists():  # the driver has one
                 pid = json.loads(attempts.read_text().splitlines()[0])["pid"]
                 os.kill(pid, signal.SIGKILL)
+                if files == "ray":
+                    where.rename(tmp_path / "lost-with-its-node")
                 killed.append(pid)
             time.sleep(0.05)
 
     killer = threading.Thread(target=kill_after_first_checkpoint)
     killer.start()
-    result = sweep.run_sweep([spec], tmp_path / "killed", report=False, log=lambda line: None)
+    result = sweep.run_sweep([spec], out, files=files, node_scratch=str(scratch), report=False, log=lambda line: None)
     killer.join()
     assert killed, "the run finished before it could be killed"
     assert [o["status"] for o in result.done] == ["done"], result
@@ -144,14 +164,20 @@ def test_a_killed_worker_is_retried_and_resumes_to_the_uninterrupted_runs_number
     assert len(attempts) == 2 and attempts[1]["resumed_from_frames"] >= 1_600 and attempts[1]["pid"] != killed[0]
     assert result.done[0]["frames_redone"] == attempts[1]["frames_redone"]
     ours, _, _ = load_run_checkpoint(run_dir)
-    theirs, _, _ = load_run_checkpoint(Path(reference.run_dir))
+    theirs, _, _ = load_run_checkpoint(uninterrupted)
     assert ours["counters"] == theirs["counters"]
     for key, value in ours["agent"]["online"].items():
         assert torch.equal(value, theirs["agent"]["online"][key]), key
+    for name in ("model.safetensors", sweep.DONE_FILE, "config.json"):
+        assert (run_dir / name).exists(), name
+    assert not (out / runstore.INCOMING_DIR).exists()
+    if files == "ray":  # the node keeps nothing: the run directory is the driver's
+        assert not any(scratch.rglob("*.pt")) and not node_dir().exists()
 
 
 def test_a_sweep_on_a_ray_cluster_started_apart(tmp_path):
-    """`ray start --head` on 127.0.0.1 with 2 CPUs, the sweep pointed at its address, then `ray stop`."""
+    """`ray start --head` on 127.0.0.1 with 2 CPUs, the sweep pointed at its address with its files
+    sent through Ray; then the cluster's processes are stopped."""
     ray_bin = Path(sys.executable).parent / "ray"
     port = 46_379 + os.getpid() % 1000
     env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
@@ -164,9 +190,15 @@ def test_a_sweep_on_a_ray_cluster_started_apart(tmp_path):
     try:
         assert start.returncode == 0, start.stderr[-2000:]
         specs = small_specs(tmp_path / "sweep", agents=("nature",), seeds=(0, 1))
+        # the runs' files sent through Ray, as a cluster without a shared filesystem needs
         result = sweep.run_sweep(specs, tmp_path / "sweep", ray_address=f"127.0.0.1:{port}", report=False,
-                                 log=lambda line: None)
+                                 files="ray", node_scratch=str(tmp_path / "node"), log=lambda line: None)
         assert sorted(o["run"] for o in result.done) == ["catch-nature-seed0", "catch-nature-seed1"]
+        for spec in specs:
+            state, _, _ = load_run_checkpoint(Path(spec.run_dir))
+            assert state["counters"]["steps"] * 4 == 2_000
+            assert (Path(spec.run_dir) / sweep.DONE_FILE).exists() and (Path(spec.run_dir) / "evals.csv").exists()
+        assert not any(p.is_file() for p in (tmp_path / "node").rglob("*")), "the node kept files"
     finally:  # not `ray stop`, which would stop every Ray on the machine (another test's too)
         stop_processes_mentioning(str(temp))
         subprocess.run(["rm", "-rf", str(temp)])

@@ -136,6 +136,11 @@ def build_parser() -> argparse.ArgumentParser:
                                                                 "cluster's CPUs allow)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default=None,
                    help="where each run's networks run (default: cuda when --gpus-per-run > 0, else cpu)")
+    p.add_argument("--files", choices=("auto", "shared", "ray"), default="auto",
+                   help="how the runs' files reach SWEEP_DIR: shared (every node writes into it: one machine, NFS), "
+                        "ray (each run trains in its node's temp directory and sends its checkpoints and the "
+                        "finished run to SWEEP_DIR through Ray), auto (ray from the nodes that do not see "
+                        "SWEEP_DIR, shared from the others; the default)")
 
     p = sub.add_parser("eval", help="evaluate a trained agent")
     p.add_argument("run", type=Path, help="a run directory, one checkpoint folder, or a model file (.safetensors)")
@@ -396,7 +401,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         sweep.save_spec(out, specs)
     print(f"sweep of {len(specs)} runs into {out}", flush=True)
     result = sweep.run_sweep(specs, out, ray_address=args.ray, cpus_per_run=args.cpus_per_run,
-                             gpus_per_run=args.gpus_per_run, max_parallel=args.max_parallel,
+                             gpus_per_run=args.gpus_per_run, max_parallel=args.max_parallel, files=args.files,
                              log=lambda line: print(line, flush=True))
     for line in sweep.summary_lines(result):
         print(line)

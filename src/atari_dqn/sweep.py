@@ -10,10 +10,13 @@ died (`max_retries`), and the retry resumes from the checkpoint, exactly, rather
 again. A run that fails for its own reason (a bad setting, a NaN) is not retried: it is marked
 failed with its one-line reason and the others go on. Running the same command again (or
 `--resume SWEEP_DIR`) skips the finished runs. Ctrl-C on the driver asks every running run to stop
-at its next step with a checkpoint (a small Ray actor the tasks poll), then exits.
+at its next step with a checkpoint (a small Ray actor, `SweepControl`, that the runs report their
+progress to and poll), then exits.
 
-The runs' files must reach the driver's SWEEP_DIR: on one machine, or on a cluster whose nodes
-share SWEEP_DIR's filesystem (NFS, a mounted bucket), they are written there directly.
+The runs' files reach the driver's SWEEP_DIR in one of two ways (`--files`, see `Transport`): on
+one machine, or on a cluster whose nodes share SWEEP_DIR's filesystem (NFS), a run writes there
+directly; on a node that does not see SWEEP_DIR it trains in a scratch directory of its own and
+sends each checkpoint, and at the end the whole run directory, through Ray (`runstore`).
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ import contextlib
 import io
 import json
 import os
+import shutil
 import signal
 import sys
 import threading
@@ -126,66 +130,129 @@ def plan(out: Path, games: list[str], agents: list[str], seeds: list[int], *, fr
 
 
 # ----------------------------------------------------------------- one run, inside a Ray task
-def _last_logged_frames(run_dir: Path) -> int:
-    """The frames of train.csv's last row (what a lost attempt had reached, to the logging period)."""
+def _last_row(run_dir: Path) -> dict[str, str] | None:
+    """train.csv's last complete row, or None before the first."""
     path = run_dir / "train.csv"
-    if not path.exists():
-        return 0
-    lines = path.read_text().strip().splitlines()
-    if len(lines) < 2:
-        return 0
-    header = lines[0].split(",")
-    return int(float(lines[-1].split(",")[header.index("frames")]))
+    try:
+        with open(path, "rb") as f:
+            header = f.readline().decode().strip().split(",")
+            start = max(0, path.stat().st_size - 4096)
+            f.seek(start)
+            pieces = f.read().decode(errors="replace").split("\n")
+    except OSError:
+        return None
+    # the first piece may begin mid-line, and the last follows the last newline (a row being written)
+    rows = [line for line in pieces[1 if start else 0:-1] if line.strip()]
+    values = rows[-1].split(",") if rows else []
+    if len(values) != len(header) or values == header:
+        return None
+    return dict(zip(header, values))
 
 
-def run_one(spec: RunSpec, stop: Any = None) -> dict[str, Any]:
+def _last_logged_frames(run_dir: Path) -> int:
+    """The frames of train.csv's last row (what an attempt had reached, to the logging period)."""
+    row = _last_row(Path(run_dir))
+    return int(float(row["frames"])) if row else 0
+
+
+@dataclass(frozen=True)
+class Transport:
+    """How a run's files reach the driver's SWEEP_DIR. `shared`: the run writes there itself (one
+    machine, or nodes that mount it). `ray`: it trains in a scratch directory of its node and
+    `store` (a `runstore.RunStore` on the driver's node) receives its checkpoints and files. `auto`:
+    `ray` on the nodes that do not see SWEEP_DIR's token, `shared` on the others."""
+
+    mode: str = "shared"
+    token: str = ""
+    store: Any = None
+    scratch: str | None = None  # where the shipped runs train on their nodes (default: the node's temp dir)
+
+    def ships(self, sweep_dir: Path) -> bool:
+        from atari_dqn.runstore import shares_sweep_dir
+
+        return self.mode == "ray" or (self.mode == "auto" and not shares_sweep_dir(sweep_dir, self.token))
+
+
+def run_one(spec: RunSpec, control: Any = None, transport: Transport | None = None) -> dict[str, Any]:
     """Train (or resume) and evaluate one run; returns its outcome. Never raises for the run's own
     errors: they come back as {"status": "failed", "reason": one line}."""
-    from atari_dqn import api, checkpoint, cli
+    from atari_dqn import api, runstore
 
-    run_dir = Path(spec.run_dir)
     # Ray's workers block SIGINT; the training loop's stop-with-a-checkpoint needs it delivered
     blocked = signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
-    watcher = _StopWatcher(stop) if stop is not None else None
+    run_dir = Path(spec.run_dir)
+    shipped = transport is not None and transport.ships(run_dir.parent)
+    if shipped:
+        run_dir = runstore.node_run_dir(transport.scratch, transport.token, spec.name)
+    watcher = _RunWatcher(control, spec.name, run_dir) if control is not None else None
+    shipper = None
     try:
         values = {**spec.overrides, "game": spec.game, "seed": spec.seed}
         if spec.frames is not None:
             values["total_frames"] = spec.frames
         config = api.make_config(spec.agent, **values)
-        redone = 0
-        if checkpoint.complete_checkpoints(run_dir):  # an earlier attempt (or sweep) left one
-            state, _, directory = checkpoint.load_run_checkpoint(run_dir)
-            resumed_from = state["counters"]["steps"] * config.action_repeat_frames
-            redone = max(0, _last_logged_frames(run_dir) - resumed_from)
-            _append(run_dir / ATTEMPTS_FILE, {"pid": os.getpid(), "resumed_from_frames": resumed_from,
-                                              "frames_redone": redone})
-            result = api.resume(run_dir, device=spec.device, progress=False, tensorboard=False)
-        else:
-            run_dir.mkdir(parents=True, exist_ok=True)
-            _append(run_dir / ATTEMPTS_FILE, {"pid": os.getpid(), "resumed_from_frames": 0, "frames_redone": 0})
-            result = api.train(config, run_dir, device=spec.device, force=True, progress=False, tensorboard=False)
-        if result.stopped_early:
-            return {"run": spec.name, "status": "stopped", "frames": result.frames}
-        error = io.StringIO()
-        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(error):
-            code = cli.main(["eval", str(run_dir), "--device", spec.device])
-        if code != 0:
-            return {"run": spec.name, "status": "failed", "reason": _one_line(error.getvalue()) or "eval failed"}
-        evals = sorted(run_dir.glob("eval-*.json"), key=lambda p: p.stat().st_mtime)
-        score = json.loads(evals[-1].read_text())["mean"]
-        outcome = {"run": spec.name, "status": "done", "frames": result.frames, "score": score,
-                   "frames_redone": sum(json.loads(line)["frames_redone"]
-                                        for line in (run_dir / ATTEMPTS_FILE).read_text().splitlines())}
-        (run_dir / DONE_FILE).write_text(json.dumps(outcome) + "\n")
-        return outcome
+        if shipped:
+            run_dir.parent.mkdir(parents=True, exist_ok=True)
+            runstore.pull(transport.store, spec.name, run_dir)  # a lost node's run goes on from the driver's copy
+            shipper = runstore.CheckpointShipper(transport.store, run_dir, spec.name, config.keep_checkpoints)
+        outcome = _train_and_evaluate(spec, config, run_dir, control, watcher)
     except UserError as e:
-        return {"run": spec.name, "status": "failed", "reason": _one_line(str(e))}
+        outcome = {"run": spec.name, "status": "failed", "reason": _one_line(str(e))}
     except Exception as e:  # the run's own bug or bad state: reported, the sweep goes on
-        return {"run": spec.name, "status": "failed", "reason": _one_line(f"{type(e).__name__}: {e}")}
+        outcome = {"run": spec.name, "status": "failed", "reason": _one_line(f"{type(e).__name__}: {e}")}
     finally:
         if watcher is not None:
             watcher.close()
         signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
+    if shipper is not None:
+        try:
+            shipper.finish()  # the whole run directory to the driver, then nothing is left on the node
+        except Exception as e:
+            return {"run": spec.name, "status": "failed",
+                    "reason": _one_line(f"could not send {run_dir} to the driver: {type(e).__name__}: {e}")}
+        shutil.rmtree(run_dir, ignore_errors=True)
+    return outcome
+
+
+def _train_and_evaluate(spec: RunSpec, config: Any, run_dir: Path, control: Any,
+                        watcher: "_RunWatcher | None") -> dict[str, Any]:
+    from atari_dqn import api, checkpoint, cli
+
+    redone = 0
+    if checkpoint.complete_checkpoints(run_dir):  # an earlier attempt (or sweep) left one
+        state, _, _ = checkpoint.load_run_checkpoint(run_dir)
+        resumed_from = state["counters"]["steps"] * config.action_repeat_frames
+        reached = _last_logged_frames(run_dir)
+        if control is not None:  # what a lost attempt last reported, past the logs its node took with it
+            import ray
+
+            reached = max(reached, ray.get(control.frames_reached.remote(spec.name)))
+        redone = max(0, reached - resumed_from)
+        _append(run_dir / ATTEMPTS_FILE, {"pid": os.getpid(), "resumed_from_frames": resumed_from,
+                                          "frames_redone": redone})
+        result = api.resume(run_dir, device=spec.device, progress=False, tensorboard=False)
+    else:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        _append(run_dir / ATTEMPTS_FILE, {"pid": os.getpid(), "resumed_from_frames": 0, "frames_redone": 0})
+        result = api.train(config, run_dir, device=spec.device, force=True, progress=False, tensorboard=False)
+    if result.stopped_early:
+        return {"run": spec.name, "status": "stopped", "frames": result.frames}
+    if watcher is not None:
+        watcher.evaluating = True
+    error = io.StringIO()
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(error):
+        code = cli.main(["eval", str(run_dir), "--device", spec.device])
+    if code == 130:  # asked to stop while evaluating: the next sweep evaluates it again
+        return {"run": spec.name, "status": "stopped", "frames": result.frames}
+    if code != 0:
+        return {"run": spec.name, "status": "failed", "reason": _one_line(error.getvalue()) or "eval failed"}
+    evals = sorted(run_dir.glob("eval-*.json"), key=lambda p: p.stat().st_mtime)
+    score = json.loads(evals[-1].read_text())["mean"]
+    outcome = {"run": spec.name, "status": "done", "frames": result.frames, "score": score,
+               "frames_redone": sum(json.loads(line)["frames_redone"]
+                                    for line in (run_dir / ATTEMPTS_FILE).read_text().splitlines())}
+    (run_dir / DONE_FILE).write_text(json.dumps(outcome) + "\n")
+    return outcome
 
 
 def _one_line(text: str) -> str:
@@ -198,41 +265,58 @@ def _append(path: Path, record: dict[str, Any]) -> None:
         f.write(json.dumps(record) + "\n")
 
 
-class _StopWatcher:
-    """Polls the sweep's stop flag (a Ray actor) and, once it is set, sends this process the
-    SIGINT that `atari-dqn train` answers by stopping at the end of the step with a checkpoint."""
+class _RunWatcher:
+    """Tells the sweep's control actor, each second, how far the run has come (from its train.csv),
+    and once the driver asks the runs to stop, sends this process the SIGINT that `atari-dqn train`
+    answers by stopping at the end of the step with a checkpoint."""
 
-    def __init__(self, flag: Any, period_s: float = 1.0) -> None:
-        self._flag, self._period, self._done = flag, period_s, threading.Event()
+    def __init__(self, control: Any, run: str, run_dir: Path, period_s: float = 1.0) -> None:
+        self._control, self._run, self._run_dir = control, run, run_dir
+        self.evaluating = False  # set once training is over: its frames per second are then 0
+        self._period, self._done = period_s, threading.Event()
         self._thread = threading.Thread(target=self._watch, daemon=True)
         self._thread.start()
 
     def _watch(self) -> None:
         import ray
 
+        signalled = False
         while not self._done.wait(self._period):
+            row = _last_row(self._run_dir) or {}
+            frames = int(float(row.get("frames") or 0))
+            rate = 0.0 if self.evaluating else float(row.get("frames_per_s") or 0)
             try:
-                if ray.get(self._flag.is_set.remote()):
-                    os.kill(os.getpid(), signal.SIGINT)
-                    return
+                stop = ray.get(self._control.heartbeat.remote(self._run, frames, rate))
             except Exception:  # the driver (and its actor) is gone: nothing to watch
                 return
+            if stop and not signalled:
+                os.kill(os.getpid(), signal.SIGINT)
+                signalled = True
 
     def close(self) -> None:
         self._done.set()
 
 
-class StopFlag:
-    """A Ray actor holding one boolean: set by the driver on Ctrl-C, read by the runs."""
+class SweepControl:
+    """A Ray actor on the driver's side: the runs report their frames and frames per second to it,
+    and read from it whether the driver has asked them to stop (Ctrl-C, SIGTERM)."""
 
     def __init__(self) -> None:
-        self.value = False
+        self.stopping = False
+        self.runs: dict[str, tuple[int, float]] = {}
 
-    def set(self) -> None:
-        self.value = True
+    def stop(self) -> None:
+        self.stopping = True
 
-    def is_set(self) -> bool:
-        return self.value
+    def heartbeat(self, run: str, frames: int, frames_per_s: float) -> bool:
+        self.runs[run] = (max(frames, self.runs.get(run, (0, 0.0))[0]), frames_per_s)
+        return self.stopping
+
+    def frames_reached(self, run: str) -> int:
+        return self.runs.get(run, (0, 0.0))[0]
+
+    def status(self) -> dict[str, tuple[int, float]]:
+        return dict(self.runs)
 
 
 # ----------------------------------------------------------------- the driver
@@ -305,13 +389,25 @@ def _init_ray(address: str | None, num_cpus: int | None) -> None:
         raise UserError(f"--ray {address or 'local'}: cannot start or reach Ray ({_one_line(str(e))})") from None
 
 
+FILES_MODES = ("auto", "shared", "ray")
+
+
 def run_sweep(specs: list[RunSpec], out: Path, *, ray_address: str | None = None, cpus_per_run: float = 1,
-              gpus_per_run: float = 0, max_parallel: int | None = None, report: bool = True,
-              progress_period_s: float = 10.0, log=print) -> SweepResult:
-    """Run every unfinished run of `specs` as a Ray task, then write the sweep's report."""
+              gpus_per_run: float = 0, max_parallel: int | None = None, files: str = "auto",
+              node_scratch: str | None = None, report: bool = True, progress_period_s: float = 10.0,
+              log=print) -> SweepResult:
+    """Run every unfinished run of `specs` as a Ray task, then write the sweep's report.
+
+    `files` says how the runs' files reach `out` (see `Transport`): `auto` (the default) sends them
+    through Ray from the nodes that do not share `out`'s filesystem; `node_scratch` is where those
+    runs train on their nodes (default: each node's temporary directory)."""
     import ray
 
+    if files not in FILES_MODES:
+        raise UserError(f"--files {files!r}: choose {', '.join(FILES_MODES)}")
     start = time.monotonic()
+    out = Path(out).resolve()
+    specs = [RunSpec(**{**asdict(s), "run_dir": str(Path(s.run_dir).resolve())}) for s in specs]
     skipped = [s.name for s in specs if (Path(s.run_dir) / DONE_FILE).exists()]
     todo = [s for s in specs if s.name not in skipped]
     if skipped:
@@ -324,7 +420,8 @@ def run_sweep(specs: list[RunSpec], out: Path, *, ray_address: str | None = None
         previous = signal.signal(signal.SIGTERM, _interrupt) if threading.current_thread() is threading.main_thread() \
             else None
         try:
-            flag = ray.remote(num_cpus=0)(StopFlag).remote()
+            control = ray.remote(num_cpus=0)(SweepControl).remote()
+            transport = _transport(ray, out, files, node_scratch)
             task = ray.remote(max_retries=TASK_RETRIES, retry_exceptions=False)(run_one)
             options = {"num_cpus": cpus_per_run, "num_gpus": gpus_per_run}
             capacity = int(ray.cluster_resources().get("CPU", 1) // max(cpus_per_run, 1e-9)) or 1
@@ -335,7 +432,7 @@ def run_sweep(specs: list[RunSpec], out: Path, *, ray_address: str | None = None
                 while queue or running:
                     while queue and len(running) < parallel:
                         spec = queue.pop(0)
-                        running[task.options(**options).remote(spec, flag)] = spec
+                        running[task.options(**options).remote(spec, control, transport)] = spec
                     ready, _ = ray.wait(list(running), num_returns=1, timeout=1.0)
                     for ref in ready:
                         spec = running.pop(ref)
@@ -344,18 +441,21 @@ def run_sweep(specs: list[RunSpec], out: Path, *, ray_address: str | None = None
                         if outcome["status"] == "failed":
                             log(f"{spec.name}: failed: {outcome['reason']}")
                     if time.monotonic() - last_progress >= progress_period_s or not (queue or running):
-                        log(_progress_line(specs, done, failed, running, queue, skipped, start))
+                        log(_progress_line(ray, control, specs, done, failed, running, queue, skipped, start))
                         last_progress = time.monotonic()
             except KeyboardInterrupt:
                 log("stopping the sweep: every running run saves a checkpoint "
                     f"(continue with: atari-dqn sweep --resume {out})")
-                ray.get(flag.set.remote())
+                ray.get(control.stop.remote())
                 for ref, spec in running.items():
                     outcome = _outcome(ray, ref, spec)
                     {"done": done, "failed": failed, "stopped": stopped}[outcome["status"]].append(outcome)
                 return SweepResult(done, failed, stopped, skipped, None, time.monotonic() - start)
         finally:
+            from atari_dqn.runstore import INCOMING_DIR
+
             ray.shutdown()
+            shutil.rmtree(out / INCOMING_DIR, ignore_errors=True)  # uploads that a lost node left unfinished
             if previous is not None:
                 signal.signal(signal.SIGTERM, previous)
     page = None
@@ -366,6 +466,20 @@ def run_sweep(specs: list[RunSpec], out: Path, *, ray_address: str | None = None
 
         page = write_report([load_run(p) for p in finished], out / "report", warn=lambda m: log(f"report: {m}"))
     return SweepResult(done, failed, stopped, skipped, page, time.monotonic() - start)
+
+
+def _transport(ray: Any, out: Path, files: str, node_scratch: str | None) -> Transport:
+    """The sweep's Transport; its RunStore actor (on this, the driver's, node) only where runs may
+    need it: `ray`, or `auto` on a cluster of more than one node."""
+    from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+    from atari_dqn.runstore import RunStore, write_token
+
+    if files == "shared" or (files == "auto" and sum(n["Alive"] for n in ray.nodes()) <= 1):
+        return Transport("shared")
+    here = NodeAffinitySchedulingStrategy(ray.get_runtime_context().get_node_id(), soft=False)
+    store = ray.remote(num_cpus=0)(RunStore).options(scheduling_strategy=here).remote(str(out))
+    return Transport(files, write_token(out), store, node_scratch)
 
 
 def _interrupt(signum: int, frame: Any) -> None:
@@ -380,25 +494,21 @@ def _outcome(ray: Any, ref: Any, spec: RunSpec) -> dict[str, Any]:
         return {"run": spec.name, "status": "failed", "reason": _one_line(f"{type(e).__name__}: {e}")}
 
 
-def _progress_line(specs: list[RunSpec], done: list, failed: list, running: dict, queue: list, skipped: list,
-                   start: float) -> str:
-    """runs done / running / queued / failed, frames per second summed over the running runs
-    (from their train.csv), and the time left at that rate."""
-    import csv
-
+def _progress_line(ray: Any, control: Any, specs: list[RunSpec], done: list, failed: list, running: dict,
+                   queue: list, skipped: list, start: float) -> str:
+    """runs done / running / queued / failed, frames per second summed over the runs training now
+    (as they last reported to the control actor), and the time left at that rate."""
     from atari_dqn.config import make_config
 
-    fps, left_frames = 0.0, 0
-    for spec in running.values():
-        path = Path(spec.run_dir) / "train.csv"
-        if path.exists():
-            with open(path, newline="") as f:
-                rows = list(csv.DictReader(f))
-            if rows:
-                fps += float(rows[-1]["frames_per_s"] or 0)
+    try:
+        reports = ray.get(control.status.remote(), timeout=10)
+    except Exception:  # the actor is busy or gone: the counts alone
+        reports = {}
+    fps = sum(reports.get(spec.name, (0, 0.0))[1] for spec in running.values())
+    left_frames = 0
     for spec in list(running.values()) + queue:
         total = spec.frames or make_config(spec.agent, {"game": spec.game, **spec.overrides}).total_frames
-        left_frames += max(0, total - _last_logged_frames(Path(spec.run_dir)))
+        left_frames += max(0, total - reports.get(spec.name, (0, 0.0))[0])
     left = f"{left_frames / fps / 60:.0f} min left at that rate" if fps > 0 else "time left: not yet known"
     return (f"sweep: {len(done) + len(skipped)}/{len(specs)} done, {len(running)} running, {len(queue)} queued, "
             f"{len(failed)} failed; {fps:,.0f} frames/s; {left}; {time.monotonic() - start:.0f} s so far")
