@@ -161,7 +161,8 @@ def test_a_killed_worker_is_retried_and_resumes_to_the_uninterrupted_runs_number
     assert killed, "the run finished before it could be killed"
     assert [o["status"] for o in result.done] == ["done"], result
     attempts = [json.loads(line) for line in (run_dir / sweep.ATTEMPTS_FILE).read_text().splitlines()]
-    assert len(attempts) == 2 and attempts[1]["resumed_from_frames"] >= 1_600 and attempts[1]["pid"] != killed[0]
+    assert len(attempts) == 2 and attempts[1]["pid"] != killed[0]
+    assert 1_600 <= attempts[1]["resumed_from_frames"] < 4_800, "killed mid-run, resumed from a checkpoint"
     assert result.done[0]["frames_redone"] == attempts[1]["frames_redone"]
     ours, _, _ = load_run_checkpoint(run_dir)
     theirs, _, _ = load_run_checkpoint(uninterrupted)
