@@ -199,7 +199,7 @@ def test_a_sweep_on_a_ray_cluster_started_apart(tmp_path):
             state, _, _ = load_run_checkpoint(Path(spec.run_dir))
             assert state["counters"]["steps"] * 4 == 2_000
             assert (Path(spec.run_dir) / sweep.DONE_FILE).exists() and (Path(spec.run_dir) / "evals.csv").exists()
-        assert not any(p.is_file() for p in (tmp_path / "node").rglob("*")), "the node kept files"
+        assert not any((tmp_path / "node").iterdir()), "the node kept files"
     finally:  # not `ray stop`, which would stop every Ray on the machine (another test's too)
         stop_processes_mentioning(str(temp))
         subprocess.run(["rm", "-rf", str(temp)])

@@ -211,6 +211,8 @@ def run_one(spec: RunSpec, control: Any = None, transport: Transport | None = No
             return {"run": spec.name, "status": "failed",
                     "reason": _one_line(f"could not send {run_dir} to the driver: {type(e).__name__}: {e}")}
         shutil.rmtree(run_dir, ignore_errors=True)
+        with contextlib.suppress(OSError):  # the sweep's scratch directory, once its last run has left
+            run_dir.parent.rmdir()
     return outcome
 
 
@@ -497,7 +499,8 @@ def _outcome(ray: Any, ref: Any, spec: RunSpec) -> dict[str, Any]:
 def _progress_line(ray: Any, control: Any, specs: list[RunSpec], done: list, failed: list, running: dict,
                    queue: list, skipped: list, start: float) -> str:
     """runs done / running / queued / failed, frames per second summed over the runs training now
-    (as they last reported to the control actor), and the time left at that rate."""
+    (as of each one's last train.csv row, which its watcher reports to the control actor), and the
+    time left at that rate."""
     from atari_dqn.config import make_config
 
     try:
