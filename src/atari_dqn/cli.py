@@ -140,7 +140,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="how the runs' files reach SWEEP_DIR: shared (every node writes into it: one machine, NFS), "
                         "ray (each run trains in its node's temp directory and sends its checkpoints and the "
                         "finished run to SWEEP_DIR through Ray), auto (ray from the nodes that do not see "
-                        "SWEEP_DIR, shared from the others; the default)")
+                        "SWEEP_DIR, shared from the others; default auto)")
 
     p = sub.add_parser("eval", help="evaluate a trained agent")
     p.add_argument("run", type=Path, help="a run directory, one checkpoint folder, or a model file (.safetensors)")
