@@ -45,6 +45,7 @@ def make_run(root: Path, checkpoints: list[int]) -> Path:
     (run / "train.csv").write_text("frames,frames_per_s\n400,10\n800,11\n12")  # a row being written
     (run / "config.json").write_text('{"game": "catch"}\n')
     (run / ".lock").write_text("123\n")
+    (run / ".summary.json.k2j4.tmp").write_text('{"half": ')  # an atomic write not yet renamed
     (run / "empty.json").write_bytes(b"")
     return run
 
@@ -59,6 +60,7 @@ def test_a_push_lands_complete_checkpoints_and_whole_log_lines_only(tmp_path, st
     assert (driver / "train.csv").read_text() == "frames,frames_per_s\n400,10\n800,11\n"
     assert (driver / "config.json").exists() and (driver / "empty.json").read_bytes() == b""
     assert not (driver / ".lock").exists(), "the node's lock is not the driver's"
+    assert not (driver / ".summary.json.k2j4.tmp").exists(), "a file still being written is not sent"
     assert not any((tmp_path / "sweep" / runstore.INCOMING_DIR).iterdir()), "the upload was cleared"
 
 

@@ -25,12 +25,11 @@ from typing import Any, Iterator
 
 from atari_dqn.checkpoint import CHECKPOINTS_DIR, complete_checkpoints
 from atari_dqn.files import fsync_dir, fsync_file
-from atari_dqn.runlock import LOCK_NAME
+from atari_dqn.sweep import DONE_FILE
 
 CHUNK_BYTES = 16 * 2**20  # the most one actor call carries (Ray keeps it in its object store meanwhile)
 INCOMING_DIR = ".incoming"
 TOKEN_FILE = ".sweep-token"  # a node that reads the driver's token in SWEEP_DIR shares its filesystem
-LAST_FILES = ("sweep-done.json",)  # moved into place after everything else: they say the run is complete
 
 
 def _relative(path: str) -> PurePosixPath:
@@ -42,11 +41,12 @@ def _relative(path: str) -> PurePosixPath:
 
 
 def run_files(run_dir: Path) -> list[str]:
-    """The run's files outside its checkpoints (logs, config, model, evaluations), as relative paths."""
+    """The run's files outside its checkpoints (logs, config, model, evaluations), as relative paths;
+    not its hidden ones (the lock, a file being written atomically, still under its temporary name)."""
     found = []
     for path in sorted(Path(run_dir).rglob("*")):
         rel = path.relative_to(run_dir)
-        if path.is_file() and rel.parts[0] not in (CHECKPOINTS_DIR, LOCK_NAME):
+        if path.is_file() and rel.parts[0] != CHECKPOINTS_DIR and not any(p.startswith(".") for p in rel.parts):
             found.append(rel.as_posix())
     return found
 
@@ -112,7 +112,7 @@ class RunStore:
             for old in complete_checkpoints(run_dir)[:-max(1, keep_checkpoints)]:
                 shutil.rmtree(old, ignore_errors=True)
         files = [p for p in sorted(staging.rglob("*")) if p.is_file() and CHECKPOINTS_DIR not in p.parts]
-        for path in sorted(files, key=lambda p: p.name in LAST_FILES):
+        for path in sorted(files, key=lambda p: p.name == DONE_FILE):  # last: it says the run is complete
             target = run_dir / path.relative_to(staging)
             target.parent.mkdir(parents=True, exist_ok=True)
             os.replace(path, target)
@@ -214,9 +214,8 @@ class CheckpointShipper:
 
     def __init__(self, store: Any, run_dir: Path, run: str, keep_checkpoints: int, period_s: float = 1.0) -> None:
         self.store, self.run_dir, self.run, self.keep = store, Path(run_dir), run, keep_checkpoints
-        self.sent: str | None = None
         existing = complete_checkpoints(self.run_dir)
-        self.sent = existing[-1].name if existing else None  # the store has it already (it came from there)
+        self.sent: str | None = existing[-1].name if existing else None  # the store has it already (it came from there)
         self._period, self._done, self._lock = period_s, threading.Event(), threading.Lock()
         self._thread = threading.Thread(target=self._watch, daemon=True)
         self._thread.start()

@@ -30,7 +30,7 @@ import signal
 import sys
 import threading
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -219,6 +219,7 @@ def run_one(spec: RunSpec, control: Any = None, transport: Transport | None = No
 def _train_and_evaluate(spec: RunSpec, config: Any, run_dir: Path, control: Any,
                         watcher: "_RunWatcher | None") -> dict[str, Any]:
     from atari_dqn import api, checkpoint, cli
+    from atari_dqn.files import write_text
 
     redone = 0
     if checkpoint.complete_checkpoints(run_dir):  # an earlier attempt (or sweep) left one
@@ -253,7 +254,7 @@ def _train_and_evaluate(spec: RunSpec, config: Any, run_dir: Path, control: Any,
     outcome = {"run": spec.name, "status": "done", "frames": result.frames, "score": score,
                "frames_redone": sum(json.loads(line)["frames_redone"]
                                     for line in (run_dir / ATTEMPTS_FILE).read_text().splitlines())}
-    (run_dir / DONE_FILE).write_text(json.dumps(outcome) + "\n")
+    write_text(run_dir / DONE_FILE, json.dumps(outcome) + "\n")  # atomic: it says the run is complete
     return outcome
 
 
@@ -263,7 +264,9 @@ def _one_line(text: str) -> str:
 
 
 def _append(path: Path, record: dict[str, Any]) -> None:
-    with open(path, "a") as f:
+    from atari_dqn.files import open_append
+
+    with open_append(path) as f:
         f.write(json.dumps(record) + "\n")
 
 
@@ -409,14 +412,13 @@ def run_sweep(specs: list[RunSpec], out: Path, *, ray_address: str | None = None
         raise UserError(f"--files {files!r}: choose {', '.join(FILES_MODES)}")
     start = time.monotonic()
     out = Path(out).resolve()
-    specs = [RunSpec(**{**asdict(s), "run_dir": str(Path(s.run_dir).resolve())}) for s in specs]
+    specs = [replace(s, run_dir=str(Path(s.run_dir).resolve())) for s in specs]
     skipped = [s.name for s in specs if (Path(s.run_dir) / DONE_FILE).exists()]
     todo = [s for s in specs if s.name not in skipped]
     if skipped:
         log(f"{len(skipped)} of {len(specs)} runs already finished; skipping them")
-    done: list[dict[str, Any]] = []
-    failed: list[dict[str, Any]] = []
-    stopped: list[dict[str, Any]] = []
+    outcomes: dict[str, list[dict[str, Any]]] = {"done": [], "failed": [], "stopped": []}
+    done, failed, stopped = outcomes["done"], outcomes["failed"], outcomes["stopped"]
     if todo:
         _init_ray(ray_address, None)
         previous = signal.signal(signal.SIGTERM, _interrupt) if threading.current_thread() is threading.main_thread() \
@@ -430,6 +432,7 @@ def run_sweep(specs: list[RunSpec], out: Path, *, ray_address: str | None = None
             parallel = max(1, min(max_parallel or capacity, len(todo)))
             queue, running = list(todo), {}
             last_progress = 0.0
+            totals = {s.name: _total_frames(s) for s in todo}
             try:
                 while queue or running:
                     while queue and len(running) < parallel:
@@ -439,11 +442,11 @@ def run_sweep(specs: list[RunSpec], out: Path, *, ray_address: str | None = None
                     for ref in ready:
                         spec = running.pop(ref)
                         outcome = _outcome(ray, ref, spec)
-                        {"done": done, "failed": failed, "stopped": stopped}[outcome["status"]].append(outcome)
+                        outcomes[outcome["status"]].append(outcome)
                         if outcome["status"] == "failed":
                             log(f"{spec.name}: failed: {outcome['reason']}")
                     if time.monotonic() - last_progress >= progress_period_s or not (queue or running):
-                        log(_progress_line(ray, control, specs, done, failed, running, queue, skipped, start))
+                        log(_progress_line(ray, control, specs, totals, done, failed, running, queue, skipped, start))
                         last_progress = time.monotonic()
             except KeyboardInterrupt:
                 log("stopping the sweep: every running run saves a checkpoint "
@@ -451,7 +454,7 @@ def run_sweep(specs: list[RunSpec], out: Path, *, ray_address: str | None = None
                 ray.get(control.stop.remote())
                 for ref, spec in running.items():
                     outcome = _outcome(ray, ref, spec)
-                    {"done": done, "failed": failed, "stopped": stopped}[outcome["status"]].append(outcome)
+                    outcomes[outcome["status"]].append(outcome)
                 return SweepResult(done, failed, stopped, skipped, None, time.monotonic() - start)
         finally:
             from atari_dqn.runstore import INCOMING_DIR
@@ -496,13 +499,17 @@ def _outcome(ray: Any, ref: Any, spec: RunSpec) -> dict[str, Any]:
         return {"run": spec.name, "status": "failed", "reason": _one_line(f"{type(e).__name__}: {e}")}
 
 
-def _progress_line(ray: Any, control: Any, specs: list[RunSpec], done: list, failed: list, running: dict,
-                   queue: list, skipped: list, start: float) -> str:
+def _total_frames(spec: RunSpec) -> int:
+    from atari_dqn.config import make_config
+
+    return spec.frames or make_config(spec.agent, {"game": spec.game, **spec.overrides}).total_frames
+
+
+def _progress_line(ray: Any, control: Any, specs: list[RunSpec], totals: dict[str, int], done: list, failed: list,
+                   running: dict, queue: list, skipped: list, start: float) -> str:
     """runs done / running / queued / failed, frames per second summed over the runs training now
     (as of each one's last train.csv row, which its watcher reports to the control actor), and the
     time left at that rate."""
-    from atari_dqn.config import make_config
-
     try:
         reports = ray.get(control.status.remote(), timeout=10)
     except Exception:  # the actor is busy or gone: the counts alone
@@ -510,8 +517,7 @@ def _progress_line(ray: Any, control: Any, specs: list[RunSpec], done: list, fai
     fps = sum(reports.get(spec.name, (0, 0.0))[1] for spec in running.values())
     left_frames = 0
     for spec in list(running.values()) + queue:
-        total = spec.frames or make_config(spec.agent, {"game": spec.game, **spec.overrides}).total_frames
-        left_frames += max(0, total - reports.get(spec.name, (0, 0.0))[0])
+        left_frames += max(0, totals[spec.name] - reports.get(spec.name, (0, 0.0))[0])
     left = f"{left_frames / fps / 60:.0f} min left at that rate" if fps > 0 else "time left: not yet known"
     return (f"sweep: {len(done) + len(skipped)}/{len(specs)} done, {len(running)} running, {len(queue)} queued, "
             f"{len(failed)} failed; {fps:,.0f} frames/s; {left}; {time.monotonic() - start:.0f} s so far")
