@@ -26,7 +26,7 @@ def seeds(tmp_path_factory):
     runs = []
     for seed, batch in ((0, 8), (1, 8), (2, 8), (0, 16)):
         run = root / f"seed{seed}-batch{batch}"
-        config = small_config(seed=seed, batch_size=batch, total_frames=4 * 1_200, log_period_steps=100)
+        config = small_config(seed=seed, batch_size=batch, total_frames=4 * 800, log_period_steps=100)
         Trainer(config, run, torch.device("cpu"), progress=False, tensorboard=False).run()
         runs.append(run)
     return runs

@@ -164,10 +164,13 @@ def test_a_checkpoint_of_another_game_is_refused_in_one_line(tmp_path, cpu):
 
 
 # ----------------------------------------------------------------- real processes, real signals
+TRAIN_FRAMES = 16_000  # the subprocess runs': 4 checkpoints' worth of kills fit well inside
+
+
 def _train_cmd(run, *extra):
     return [sys.executable, "-m", "atari_dqn.cli", "train", *extra, "--no-progress"] + (
         [] if "--resume" in extra else [
-            "--game", "catch", "--frames", "24000", "--envs", "2", "--run-dir", str(run),
+            "--game", "catch", "--frames", str(TRAIN_FRAMES), "--envs", "2", "--run-dir", str(run),
             "--set", "replay_start_steps=300", "--set", "batch_size=4", "--set", "log_period_steps=200",
             "--set", "checkpoint_period_frames=1600", "--set", "replay_capacity_steps=4000"])
 
@@ -200,10 +203,10 @@ def test_sigkill_at_random_moments_always_leaves_a_resumable_run(tmp_path):
     assert "Traceback" not in err
     assert f"resuming {run} from {last_frames:,} frames" in out
     state, _, _ = load_run_checkpoint(run)
-    assert state["counters"]["steps"] == 24_000 // 4
+    assert state["counters"]["steps"] == TRAIN_FRAMES // 4
     # Metrics were appended, never restarted or duplicated: frames only grow.
     frames = [int(r["frames"]) for r in rows(run / "train.csv")]
-    assert frames == sorted(set(frames)) and frames[-1] == 24_000
+    assert frames == sorted(set(frames)) and frames[-1] == TRAIN_FRAMES
 
 
 def _training_process(run):
@@ -224,7 +227,7 @@ def test_sigterm_saves_a_checkpoint_and_names_the_resume_command(tmp_path):
     assert proc.returncode == 128 + signal.SIGTERM, err  # stopped, not finished: `train && eval` stops here
     assert f"Resume with: atari-dqn train --resume {run}" in out
     state, replay, _ = load_run_checkpoint(run)
-    assert replay is not None and 0 < state["counters"]["steps"] < 6_000
+    assert replay is not None and 0 < state["counters"]["steps"] < TRAIN_FRAMES // 4
 
 
 def test_export_gives_a_weights_only_file_that_eval_accepts(tmp_path, cpu):

@@ -5,12 +5,14 @@ learning Catch and surviving a stop and resume on a real ROM bit for bit."""
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 import torch
 
+from atari_dqn import envs
 from atari_dqn.agent import Agent
 from atari_dqn.config import AGENT_SUMMARIES, PRESETS, make_config
 from atari_dqn.errors import UserError
@@ -230,7 +232,7 @@ def test_every_successor_solves_catch_like_dqn(tmp_path, preset):
 
 
 @pytest.mark.parametrize("preset", SUCCESSORS)
-def test_every_successor_trains_resumes_bit_for_bit_and_evaluates_on_a_real_rom(tmp_path, preset):
+def test_every_successor_trains_resumes_bit_for_bit_and_evaluates_on_a_real_rom(tmp_path, monkeypatch, preset):
     values = dict(game="demon_attack", num_envs=2, total_frames=4 * 850, replay_capacity_steps=4_000,
                   replay_start_steps=300, batch_size=8, target_update_period_steps=200,
                   epsilon_decay_after_replay_start_steps=500, eval_period_frames=0, log_period_steps=200,
@@ -264,8 +266,12 @@ def test_every_successor_trains_resumes_bit_for_bit_and_evaluates_on_a_real_rom(
 
     policy = api.load_policy(tmp_path / "split")
     assert policy.network.noisy is config.noisy
+    # An episode cut at 2,000 frames: the same plumbing as the protocol's 18,000 (or 108,000), which an
+    # agent this young plays to the end, at a ninth of the cost (the cap itself: test_envs, test_evaluate).
+    proto = envs.PROTOCOLS[config.protocol]
+    monkeypatch.setitem(envs.PROTOCOLS, config.protocol, dataclasses.replace(proto, eval_max_episode_frames=2_000))
     result = api.evaluate(policy, episodes=1, seed=0)
-    assert len(result.scores) == 1
+    assert len(result.scores) == 1 and 0 < result.lengths_frames[0] <= 2_000
 
 
 def test_the_loop_wires_n_step_and_writes_each_minibatch_s_new_priorities(tmp_path):

@@ -25,8 +25,8 @@ from atari_dqn.errors import UserError
 
 ray = pytest.importorskip("ray", reason="ray is installed by `make test` (the test extra)")
 
-SMALL = dict(replay_capacity_steps=2_000, replay_start_steps=100, eval_period_frames=0, heldout_states=20,
-             eval_episodes=3, log_period_steps=100, checkpoint_period_frames=10**9)
+SMALL = dict(replay_capacity_steps=2_000, replay_start_steps=100, batch_size=8, eval_period_frames=0,
+             heldout_states=20, eval_episodes=3, log_period_steps=100, checkpoint_period_frames=10**9)
 SMALL_ARGS = [arg for key, value in SMALL.items() for arg in ("--set", f"{key}={value}")]
 
 

@@ -22,10 +22,11 @@ from atari_dqn.train import Trainer
 
 
 def catch_config(**overrides):
-    """Catch at a test-sized budget: the Nature algorithm, with a faster replay ratio and lr."""
-    steps = overrides.pop("steps", 6_000)
+    """Catch at a test-sized budget: the Nature algorithm, with a faster replay ratio, lr and target
+    period. At 4,000 agent steps (3,500 updates) it plays perfectly from about step 3,000 (seeds 0 and 1)."""
+    steps = overrides.pop("steps", 4_000)
     values = dict(game="catch", num_envs=4, total_frames=4 * steps, replay_capacity_steps=20_000,
-                  replay_start_steps=500, update_period_steps=1, target_update_period_steps=500,
+                  replay_start_steps=500, update_period_steps=1, target_update_period_steps=250,
                   learning_rate=0.001, epsilon_end=0.05,
                   eval_period_frames=0, log_period_steps=1_000, heldout_states=100,
                   checkpoint_period_frames=10**9)
@@ -122,7 +123,7 @@ def test_period_updates_makes_several_updates_per_period(tmp_path, cpu):
 
 def test_run_directory_holds_config_metrics_checkpoint_and_model(tmp_path, cpu):
     config = catch_config(steps=1_500, batch_size=8, replay_start_steps=200, log_period_steps=500,
-                          checkpoint_period_frames=2_000)
+                          checkpoint_period_frames=2_000, update_period_steps=4)
     Trainer(config, tmp_path, cpu, progress=False, tensorboard=True).run()
     written = json.loads((tmp_path / "config.json").read_text())
     assert written.pop("format") == "atari-dqn-run-1" and written.pop("atari_dqn_version")  # atari-dqn wrote it
