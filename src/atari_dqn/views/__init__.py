@@ -1,0 +1,1 @@
+"""What a run shows, read from its directory: plots, the HTML report, and inspect's per-step Q."""
