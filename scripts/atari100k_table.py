@@ -11,9 +11,9 @@ import argparse
 import sys
 from pathlib import Path
 
-from atari_dqn.report import summarize
-from atari_dqn.rundata import load_run
-from atari_dqn.scores import atari100k_table
+from atari_dqn.envs.scores import atari100k_table
+from atari_dqn.runs.rundata import load_run
+from atari_dqn.views.report import summarize
 
 
 def main() -> int:

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import torch
 
-from atari_dqn.bench import run_bench
 from atari_dqn.config import PRESETS
+from atari_dqn.runs.bench import run_bench
 
 COLUMNS = ("updates/s", "train agent steps/s", "train frames/s", "loop efficiency (serial / overlapped)",
            "replay bytes per transition", "minibatch sample µs", "act µs")

@@ -26,10 +26,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from atari_dqn.checkpoint import load_run_checkpoint
 from atari_dqn.config import config_from_dict
-from atari_dqn.networks import QNetwork
-from atari_dqn.replay import ReplayMemory
+from atari_dqn.learning.networks import QNetwork
+from atari_dqn.learning.replay import ReplayMemory
+from atari_dqn.runs.checkpoint import load_run_checkpoint
 
 
 def forward(network: QNetwork, states: np.ndarray, chunk: int = 256) -> np.ndarray:

@@ -88,9 +88,9 @@ def ensure_sb3_venv(venv: Path) -> Path:
 def atari_dqn_rate(game: str, seconds: float, num_envs: int | None) -> float:
     import torch
 
-    from atari_dqn.bench import train_steps_per_s
     from atari_dqn.config import make_config
-    from atari_dqn.games import normalize_game
+    from atari_dqn.envs.games import normalize_game
+    from atari_dqn.runs.bench import train_steps_per_s
 
     game = normalize_game(game)
     overrides = {"game": game} if num_envs is None else {"game": game, "num_envs": num_envs}

@@ -13,11 +13,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from atari_dqn import checkpoint
 from atari_dqn.config import make_config
-from atari_dqn.envs import make_env
-from atari_dqn.replay import ReplayMemory
-from atari_dqn.train import Trainer
+from atari_dqn.envs.ale import make_env
+from atari_dqn.learning.replay import ReplayMemory
+from atari_dqn.runs import checkpoint
+from atari_dqn.runs.train import Trainer
 
 
 def main() -> None:

@@ -1,4 +1,4 @@
-"""Tests for the DQN agent (atari_dqn.agent): the TD target, the target network, acting, state.
+"""Tests for the DQN agent (atari_dqn.learning.agent): the TD target, the target network, acting, state.
 
 The update checked here is Mnih et al. 2015, Algorithm 1:
 
@@ -19,10 +19,10 @@ import numpy as np
 import pytest
 import torch
 
-from atari_dqn.agent import Agent, epsilon_greedy
 from atari_dqn.config import make_config
-from atari_dqn.optimizers import DeepMindRMSprop
-from atari_dqn.replay import Batch
+from atari_dqn.learning.agent import Agent, epsilon_greedy
+from atari_dqn.learning.optimizers import DeepMindRMSprop
+from atari_dqn.learning.replay import Batch
 
 A = 6
 CPU = torch.device("cpu")

@@ -5,12 +5,12 @@ import numpy as np
 import pytest
 import torch
 
-import atari_dqn.evaluate
+import atari_dqn.runs.evaluate
 from atari_dqn import api, checks
-from atari_dqn.checkpoint import save_weights
 from atari_dqn.cli import main
 from atari_dqn.errors import UserError
-from atari_dqn.networks import build_network
+from atari_dqn.learning.networks import build_network
+from atari_dqn.runs.checkpoint import save_weights
 
 
 @pytest.fixture(scope="module")
@@ -29,7 +29,7 @@ def policy(model):
 
 @pytest.fixture
 def nothing_played(monkeypatch):
-    monkeypatch.setattr(atari_dqn.evaluate, "evaluate", lambda *a, **k: pytest.fail("played episodes"))
+    monkeypatch.setattr(atari_dqn.runs.evaluate, "evaluate", lambda *a, **k: pytest.fail("played episodes"))
 
 
 def frames(count=2, dtype=np.uint8):

@@ -1,4 +1,4 @@
-"""Tests for atomic saving and safe loading (atari_dqn.checkpoint).
+"""Tests for atomic saving and safe loading (atari_dqn.runs.checkpoint).
 
 A checkpoint must survive a crash at any moment (old file or new file, never half of one, and no
 temporary file left behind), and loading must never run code from the file: a damaged, foreign or
@@ -19,14 +19,20 @@ import pytest
 import torch
 from safetensors.torch import save_file
 
-from atari_dqn import checkpoint
-from atari_dqn.agent import Agent
-from atari_dqn.checkpoint import (CHECKPOINT_FORMAT, MODEL_FORMAT, atomic_write, load_checkpoint,
-                                  load_model, save_checkpoint, save_model)
 from atari_dqn.config import make_config
 from atari_dqn.errors import UserError
-from atari_dqn.networks import QNetwork
-from atari_dqn.replay import Batch
+from atari_dqn.learning.agent import Agent
+from atari_dqn.learning.networks import QNetwork
+from atari_dqn.learning.replay import Batch
+from atari_dqn.runs.checkpoint import (
+    CHECKPOINT_FORMAT,
+    MODEL_FORMAT,
+    atomic_write,
+    load_checkpoint,
+    load_model,
+    save_checkpoint,
+    save_model,
+)
 
 
 def assert_same(a, b, where="state"):

@@ -7,7 +7,6 @@ stand-ins that fail the test if reached, so a regression in an early check canno
 import argparse
 import io
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -17,13 +16,14 @@ import torch
 from safetensors.torch import save_file
 
 import atari_dqn
-import atari_dqn.bench
-import atari_dqn.evaluate
 import atari_dqn.api
-import atari_dqn.train
-from atari_dqn.checkpoint import MODEL_FORMAT
+import atari_dqn.runs.bench
+import atari_dqn.runs.evaluate
+import atari_dqn.runs.start
+import atari_dqn.runs.train
 from atari_dqn.cli import main
 from atari_dqn.config import make_config, save_config
+from atari_dqn.runs.checkpoint import MODEL_FORMAT
 
 
 class ReachedRealWork(Exception):
@@ -36,9 +36,9 @@ def _refuse(*args, **kwargs):
 
 @pytest.fixture(autouse=True)
 def no_real_work(monkeypatch, tmp_path):
-    monkeypatch.setattr(atari_dqn.api, "Trainer", _refuse)
-    monkeypatch.setattr(atari_dqn.evaluate, "evaluate", _refuse)
-    monkeypatch.setattr(atari_dqn.bench, "run_bench", _refuse)
+    monkeypatch.setattr(atari_dqn.runs.start, "Trainer", _refuse)
+    monkeypatch.setattr(atari_dqn.runs.evaluate, "evaluate", _refuse)
+    monkeypatch.setattr(atari_dqn.runs.bench, "run_bench", _refuse)
     monkeypatch.chdir(tmp_path)  # the default run directory runs/... lands here
 
 
@@ -239,7 +239,7 @@ def recorded(monkeypatch):
 
     import atari_dqn.api
 
-    monkeypatch.setattr(atari_dqn.api, "Trainer", trainer)
+    monkeypatch.setattr(atari_dqn.runs.start, "Trainer", trainer)
     return seen
 
 
@@ -376,17 +376,17 @@ def test_eval_model_with_unknown_setting_in_metadata(capsys, tmp_path):
 
 def test_eval_writes_one_file_per_protocol_epsilon_episodes_and_seed_with_the_comparison(
         monkeypatch, capsys, tmp_path):
-    from atari_dqn.checkpoint import save_model
-    from atari_dqn.evaluate import EvalResult
-    from atari_dqn.envs import PROTOCOLS
-    from atari_dqn.networks import QNetwork
+    from atari_dqn.envs.ale import PROTOCOLS
+    from atari_dqn.learning.networks import QNetwork
+    from atari_dqn.runs.checkpoint import save_model
+    from atari_dqn.runs.evaluate import EvalResult
 
     def fake_evaluate(network, config, *, episodes, epsilon, seed, protocol=None, device=None, on_episode=None):
         proto = PROTOCOLS[protocol or config.protocol]
         return EvalResult(game=config.game, protocol=proto.to_dict(), epsilon=epsilon, seed=seed,
                           scores=[1000.0 + 100 * epsilon] * episodes, lengths_frames=[400] * episodes)
 
-    monkeypatch.setattr(atari_dqn.evaluate, "evaluate", fake_evaluate)
+    monkeypatch.setattr(atari_dqn.runs.evaluate, "evaluate", fake_evaluate)
     model = tmp_path / "demon.safetensors"
     save_model(model, QNetwork(6), make_config(), 6)
     assert main(["eval", str(model), "--episodes", "3", "--device", "cpu"]) == 0
@@ -529,16 +529,16 @@ def test_an_empty_game_or_preset_is_refused_not_defaulted(capsys, flag, what):
 
 
 def _fake_evaluate(network, config, *, episodes, epsilon, seed, protocol=None, device=None, on_episode=None):
-    from atari_dqn.envs import PROTOCOLS
-    from atari_dqn.evaluate import EvalResult
+    from atari_dqn.envs.ale import PROTOCOLS
+    from atari_dqn.runs.evaluate import EvalResult
 
     return EvalResult(game=config.game, protocol=PROTOCOLS[protocol or config.protocol].to_dict(), epsilon=epsilon,
                       seed=seed, scores=[100.0] * episodes, lengths_frames=[400] * episodes)
 
 
 def _run_with_model_and_checkpoint(tmp_path, model_frames, checkpoint_frames):
-    from atari_dqn.checkpoint import save_model, save_run_checkpoint
-    from atari_dqn.networks import QNetwork
+    from atari_dqn.learning.networks import QNetwork
+    from atari_dqn.runs.checkpoint import save_model, save_run_checkpoint
 
     run, config = tmp_path / "run", make_config()
     run.mkdir()
@@ -550,7 +550,7 @@ def _run_with_model_and_checkpoint(tmp_path, model_frames, checkpoint_frames):
 
 
 def test_eval_names_the_weights_and_takes_a_checkpoint_newer_than_the_model(monkeypatch, capsys, tmp_path):
-    monkeypatch.setattr(atari_dqn.evaluate, "evaluate", _fake_evaluate)
+    monkeypatch.setattr(atari_dqn.runs.evaluate, "evaluate", _fake_evaluate)
     run = _run_with_model_and_checkpoint(tmp_path, model_frames=1_000_000, checkpoint_frames=2_000_000)
     assert main(["eval", str(run), "--episodes", "2", "--device", "cpu"]) == 0
     out = capsys.readouterr().out
@@ -561,7 +561,7 @@ def test_eval_names_the_weights_and_takes_a_checkpoint_newer_than_the_model(monk
 
 
 def test_eval_takes_the_model_when_it_is_as_new_as_the_newest_checkpoint(monkeypatch, capsys, tmp_path):
-    monkeypatch.setattr(atari_dqn.evaluate, "evaluate", _fake_evaluate)
+    monkeypatch.setattr(atari_dqn.runs.evaluate, "evaluate", _fake_evaluate)
     run = _run_with_model_and_checkpoint(tmp_path, model_frames=2_000_000, checkpoint_frames=2_000_000)
     assert main(["eval", str(run), "--episodes", "2", "--device", "cpu"]) == 0
     out = capsys.readouterr().out
@@ -569,9 +569,9 @@ def test_eval_takes_the_model_when_it_is_as_new_as_the_newest_checkpoint(monkeyp
 
 
 def test_eval_of_one_checkpoint_folder(monkeypatch, capsys, tmp_path):
-    from atari_dqn.checkpoint import complete_checkpoints
+    from atari_dqn.runs.checkpoint import complete_checkpoints
 
-    monkeypatch.setattr(atari_dqn.evaluate, "evaluate", _fake_evaluate)
+    monkeypatch.setattr(atari_dqn.runs.evaluate, "evaluate", _fake_evaluate)
     run = _run_with_model_and_checkpoint(tmp_path, model_frames=2_000_000, checkpoint_frames=1_000_000)
     (folder,) = complete_checkpoints(run)
     out_file = tmp_path / "result.json"
@@ -582,8 +582,8 @@ def test_eval_of_one_checkpoint_folder(monkeypatch, capsys, tmp_path):
 
 @pytest.mark.parametrize("where", ["missing/dir/result.json", "."])
 def test_eval_checks_that_it_can_write_before_it_plays(capsys, tmp_path, where):
-    from atari_dqn.checkpoint import save_model
-    from atari_dqn.networks import QNetwork
+    from atari_dqn.learning.networks import QNetwork
+    from atari_dqn.runs.checkpoint import save_model
 
     save_model(tmp_path / "m.safetensors", QNetwork(6), make_config(), 6)
     line = run_error(capsys, "eval", str(tmp_path / "m.safetensors"), "--out", str(tmp_path / where))

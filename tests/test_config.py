@@ -7,12 +7,11 @@ import typing
 import pytest
 
 import atari_dqn
-
 from atari_dqn.config import (
     FIELDS,
-    config_from_dict,
     PRESETS,
     Config,
+    config_from_dict,
     load_config,
     make_config,
     parse_count,
@@ -393,7 +392,7 @@ def test_batch_may_not_exceed_replay_start():
 
 def test_replay_capacity_must_fit_the_streams_by_the_memory_s_own_rule():
     """One capacity rule: the smallest capacity the config accepts is one the memory can be built with."""
-    from atari_dqn.replay import ReplayMemory
+    from atari_dqn.learning.replay import ReplayMemory
 
     small = {"replay_start_steps": 8, "batch_size": 8, "num_envs": 4}
     with pytest.raises(UserError) as error:

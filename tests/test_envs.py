@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
+import atari_dqn.envs.ale as envs
 from atari_dqn.config import make_config
-import atari_dqn.envs as envs
-from atari_dqn.envs import PROTOCOLS, AtariEnv, episode_seeds, make_env
-from atari_dqn.toy import CatchVectorEnv
+from atari_dqn.envs.ale import PROTOCOLS, AtariEnv, episode_seeds, make_env
+from atari_dqn.envs.toy import CatchVectorEnv
 
 
 def _random_steps(env, steps, seed=0):

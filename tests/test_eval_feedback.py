@@ -11,10 +11,10 @@ import time
 
 import pytest
 
-from atari_dqn.checkpoint import save_model
 from atari_dqn.cli import main
 from atari_dqn.config import make_config
-from atari_dqn.networks import QNetwork
+from atari_dqn.learning.networks import QNetwork
+from atari_dqn.runs.checkpoint import save_model
 
 EPISODE_LINE = re.compile(r"^  episode +(\d+): score +(-?\d+\.\d)  \((\d[\d,]*) (frames|agent steps)")
 
@@ -102,7 +102,7 @@ def test_eval_of_one_episode_says_episode_and_prints_it_before_the_mean(catch_ru
 
 
 def test_episode_lines_stay_plain_lines_beside_a_bar_on_a_terminal():
-    from atari_dqn.progress import EpisodeLines
+    from atari_dqn.runs.progress import EpisodeLines
 
     out, bar = io.StringIO(), io.StringIO()
     lines = EpisodeLines(2, out=out, bar_stream=bar, tty=True)
@@ -154,7 +154,7 @@ def test_inspect_ctrl_c_keeps_the_steps_of_the_finished_episodes(catch_run, cli_
 
 def test_a_ctrl_c_inside_sigint_deferred_acts_once_the_block_has_run():
     """An episode is kept and printed together, or neither: the Ctrl-C waits for both."""
-    from atari_dqn.progress import sigint_deferred
+    from atari_dqn.runs.progress import sigint_deferred
 
     handler = signal.getsignal(signal.SIGINT)
     ran = []

@@ -5,10 +5,10 @@ import sys
 
 import pytest
 
-from atari_dqn.checkpoint import MODEL_FORMAT, save_model
 from atari_dqn.cli import main
 from atari_dqn.config import make_config
-from atari_dqn.networks import QNetwork
+from atari_dqn.learning.networks import QNetwork
+from atari_dqn.runs.checkpoint import MODEL_FORMAT, save_model
 
 
 def test_eval_of_weights_for_another_action_count_is_one_line_not_a_hang(tmp_path, cli_env):
@@ -23,9 +23,10 @@ def test_eval_of_weights_for_another_action_count_is_one_line_not_a_hang(tmp_pat
 
 @pytest.mark.parametrize("count", ["-1", "0", "19"])
 def test_a_model_file_with_an_impossible_action_count_is_refused(tmp_path, capsys, count):
-    from safetensors.torch import save_file
     import json
+
     import torch
+    from safetensors.torch import save_file
 
     path = tmp_path / "m.safetensors"
     save_file({"w": torch.zeros(1)}, str(path), metadata={"format": MODEL_FORMAT, "num_actions": count,
@@ -40,7 +41,7 @@ def _catch_network(**settings):
     """A fixed, untrained network for catch (3 actions) and its config; eval mode, as a policy plays."""
     import torch
 
-    from atari_dqn.networks import build_network
+    from atari_dqn.learning.networks import build_network
 
     config = make_config("nature", {"game": "catch", "precision": "fp32", **settings})
     torch.manual_seed(11)
@@ -48,7 +49,7 @@ def _catch_network(**settings):
 
 
 def _played(network, config, episodes, seed, epsilon, monkeypatch=None, envs=None):
-    import atari_dqn.evaluate as evaluation
+    import atari_dqn.runs.evaluate as evaluation
 
     if envs is not None:
         monkeypatch.setattr(evaluation, "MAX_EVAL_ENVS", envs)
@@ -92,7 +93,7 @@ def test_a_stochastic_network_s_episode_i_is_the_same_whatever_the_count(monkeyp
 
 
 def test_each_episode_is_reported_as_it_ends_with_its_index(monkeypatch):
-    import atari_dqn.evaluate as evaluation
+    import atari_dqn.runs.evaluate as evaluation
 
     network, config = _catch_network()
     seen = []
@@ -104,10 +105,12 @@ def test_each_episode_is_reported_as_it_ends_with_its_index(monkeypatch):
 
 def test_inspect_plays_the_episodes_eval_plays():
     """`inspect --seed S` and `eval --seed S` play the same episode i (a network without noise)."""
-    from atari_dqn.api import Policy
-    from atari_dqn.inspection import record
-    import torch
     from pathlib import Path
+
+    import torch
+
+    from atari_dqn.api import Policy
+    from atari_dqn.views.inspection import record
 
     network, config = _catch_network()
     policy = Policy(network, config, 3, Path("m.safetensors"), None, None, torch.device("cpu"))

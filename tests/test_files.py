@@ -1,18 +1,18 @@
 """Writes into a run directory never follow a link: a link left at a run file's name is replaced
 (whole files) or refused (the CSVs that are appended to), and what it points to stays as it was."""
 
-import os
 
 import pytest
+from test_resume import small_config
 
-from atari_dqn.checkpoint import save_model
-from atari_dqn.cli import eval_path, main
+from atari_dqn.cli import main
 from atari_dqn.config import make_config
 from atari_dqn.errors import UserError
 from atari_dqn.files import open_append, write_text
-from atari_dqn.networks import QNetwork
-from atari_dqn.train import Trainer
-from test_resume import small_config
+from atari_dqn.learning.networks import QNetwork
+from atari_dqn.runs.checkpoint import save_model
+from atari_dqn.runs.rundir import eval_path
+from atari_dqn.runs.train import Trainer
 
 PRECIOUS = "a file the user cares about\n"
 

@@ -14,12 +14,11 @@ from pathlib import Path
 
 import pytest
 import torch
-
-from atari_dqn.checkpoint import complete_checkpoints, load_run_checkpoint
-from atari_dqn.errors import UserError
-from atari_dqn.train import Trainer
-
 from test_resume import small_config
+
+from atari_dqn.errors import UserError
+from atari_dqn.runs.checkpoint import complete_checkpoints, load_run_checkpoint
+from atari_dqn.runs.train import Trainer
 
 PAGE = 4096
 

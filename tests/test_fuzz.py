@@ -23,11 +23,11 @@ import numpy as np
 import pytest
 import torch
 from safetensors.torch import load_file, safe_open, save_file
-
-from atari_dqn import checkpoint
-from atari_dqn.cli import main
-from atari_dqn.train import Trainer
 from test_resume import small_config
+
+from atari_dqn.cli import main
+from atari_dqn.runs import checkpoint
+from atari_dqn.runs.train import Trainer
 
 SECONDS_PER_CASE = 10.0  # generous for a shared 2-core machine; a case takes well under one here
 

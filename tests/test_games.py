@@ -1,12 +1,12 @@
-"""Tests for atari_dqn.games: ROM ids, spellings, display names."""
+"""Tests for atari_dqn.envs.games: ROM ids, spellings, display names."""
 
 import csv
 from importlib import resources
 
 import pytest
 
+from atari_dqn.envs.games import all_games, display_name, normalize_game
 from atari_dqn.errors import UserError
-from atari_dqn.games import all_games, display_name, normalize_game
 
 
 def _csv_games() -> list[str]:

@@ -6,12 +6,12 @@ import json
 import numpy as np
 import pytest
 import torch
+from test_resume import small_config
 
 from atari_dqn.api import load_policy
 from atari_dqn.cli import main
-from atari_dqn.inspection import peaks_and_dips
-from atari_dqn.train import Trainer
-from test_resume import small_config
+from atari_dqn.runs.train import Trainer
+from atari_dqn.views.inspection import peaks_and_dips
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,4 @@
-"""Tests for the Nature CNN (atari_dqn.networks).
+"""Tests for the Nature CNN (atari_dqn.learning.networks).
 
 The architecture is Mnih et al. 2015 (Extended Data Table 1 / Methods): conv 32x8x8 stride 4,
 conv 64x4x4 stride 2, conv 64x3x3 stride 1, fc 512, linear to one value per action, ReLU after
@@ -14,7 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from atari_dqn.networks import NatureTorso, PlainHead, QNetwork, cpu_has_bf16, use_bf16
+from atari_dqn.learning.networks import NatureTorso, PlainHead, QNetwork, cpu_has_bf16, use_bf16
 
 B = 2  # tiny batches: the machine is shared
 
@@ -191,7 +191,7 @@ def test_gradients_reach_every_parameter():
 # --------------------------------------------------------------------------- bfloat16 option
 @pytest.mark.parametrize("distribution", ["none", "c51", "qr", "iqn"])
 def test_bf16_network_matches_fp32_within_bfloat16_precision(distribution):
-    from atari_dqn.values import make_value
+    from atari_dqn.learning.values import make_value
 
     value = make_value(make_config("nature", {"distribution": distribution}))
     torch.manual_seed(0)
@@ -216,7 +216,7 @@ def test_bf16_network_matches_fp32_within_bfloat16_precision(distribution):
 def test_use_bf16_resolves_the_precision_setting(monkeypatch, native):
     """auto: bf16 on a CPU that computes it natively, fp32 on one that does not and on a GPU;
     fp32 and bf16 are obeyed whatever the CPU."""
-    import atari_dqn.networks as networks
+    import atari_dqn.learning.networks as networks
 
     monkeypatch.setattr(networks, "cpu_has_bf16", lambda cpuinfo="/proc/cpuinfo": native)
     cpu, cuda = torch.device("cpu"), torch.device("cuda")
@@ -239,10 +239,9 @@ def test_cpu_has_bf16_reads_the_cpu_flags(tmp_path, flags, expected):
 
 
 # --------------------------------------------------------------------------- the successors' heads
-from types import SimpleNamespace  # noqa: E402
 
 from atari_dqn.config import make_config  # noqa: E402
-from atari_dqn.networks import DuelingHead, NoisyLinear, build_network  # noqa: E402
+from atari_dqn.learning.networks import DuelingHead, NoisyLinear, build_network  # noqa: E402
 
 
 def test_dueling_head_is_value_plus_centred_advantage_by_hand():

@@ -1,4 +1,4 @@
-"""Tests for DeepMind's centered RMSProp (atari_dqn.optimizers).
+"""Tests for DeepMind's centered RMSProp (atari_dqn.learning.optimizers).
 
 The rule, from the module docstring (and DeepMind's released DQN code):
 
@@ -18,7 +18,7 @@ import io
 import pytest
 import torch
 
-from atari_dqn.optimizers import DeepMindRMSprop
+from atari_dqn.learning.optimizers import DeepMindRMSprop
 
 # A few fixed gradients for a 2x3 parameter, of mixed sign and size (small ones are where the
 # constant inside vs outside the square root matters most).
@@ -340,7 +340,7 @@ def test_fused_kernel_matches_the_foreach_ops_float32(centered):
 
 def test_fused_kernel_runs_on_cpu_and_falls_back_where_it_cannot(monkeypatch):
     """Contiguous CPU tensors go through the kernel; a strided one makes its group take the foreach ops."""
-    import atari_dqn.optimizers as optimizers
+    import atari_dqn.learning.optimizers as optimizers
 
     calls = []
     kernel = optimizers._rmsprop_kernel()

@@ -25,7 +25,7 @@ PINNED = Path(__file__).parent / "data" / "pinned_dqn_losses.json"
 def short_dqn_run(tmp: Path) -> dict[str, list[float]]:
     """About 300 fp32 updates of the nature preset on Catch; every update's loss and mean Q."""
     from atari_dqn.config import make_config
-    from atari_dqn.train import Trainer
+    from atari_dqn.runs.train import Trainer
 
     config = make_config("nature", dict(
         game="catch", num_envs=4, total_frames=4 * 800, replay_capacity_steps=2_000, replay_start_steps=500,

@@ -9,12 +9,12 @@ from importlib import resources
 import numpy as np
 import pytest
 import torch
+from test_resume import small_config
 
 from atari_dqn.cli import main
 from atari_dqn.config import make_config, save_config
-from atari_dqn.plots import GRID_POINTS, moving_average, t975
-from atari_dqn.train import Trainer
-from test_resume import small_config
+from atari_dqn.runs.train import Trainer
+from atari_dqn.views.plots import GRID_POINTS, moving_average, t975
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -155,7 +155,7 @@ def test_runs_of_different_agents_are_named_by_agent_and_what_each_changed():
     from types import SimpleNamespace
 
     from atari_dqn.config import make_config
-    from atari_dqn.plots import group_labels
+    from atari_dqn.views.plots import group_labels
 
     change = {"epsilon_decay_after_replay_start_steps": 100_000}
     runs = [SimpleNamespace(config=make_config("nature", change)), SimpleNamespace(config=make_config("double", change)),
@@ -166,7 +166,7 @@ def test_runs_of_different_agents_are_named_by_agent_and_what_each_changed():
 
 
 def test_every_distributional_preset_has_its_dopamine_curve():
-    from atari_dqn.plots import DOPAMINE_AGENT, dopamine_curve
+    from atari_dqn.views.plots import DOPAMINE_AGENT, dopamine_curve
 
     # each paper's agent beside Dopamine's own version of it (Dopamine has one Rainbow for both)
     counterpart = {"c51": "C51", "qrdqn": "QR-DQN", "iqn": "IQN", "rainbow": "Rainbow", "dopamine-rainbow": "Rainbow"}
@@ -195,8 +195,8 @@ def _catch_run(path, episodes="", train=""):
 
 def _drawn_figures(monkeypatch, runs, out):
     """Draw `runs` and keep each figure (by file name) as it is saved; and the warnings."""
-    from atari_dqn import plots
-    from atari_dqn.rundata import load_run
+    from atari_dqn.runs.rundata import load_run
+    from atari_dqn.views import plots
 
     figures, warnings = {}, []
     save = plots._save

@@ -4,7 +4,7 @@ import io
 
 import pytest
 
-from atari_dqn.progress import Progress
+from atari_dqn.runs.progress import Progress
 
 
 def test_plain_lines_show_frames_rate_time_left_score_and_epsilon():

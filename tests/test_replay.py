@@ -1,4 +1,4 @@
-"""Tests for the frame-once replay memory (atari_dqn.replay).
+"""Tests for the frame-once replay memory (atari_dqn.learning.replay).
 
 A small simulator stands in for K lock-stepped Atari environments. Every frame it draws encodes
 (stream, episode, step) in its pixels, and it keeps the ground truth of every episode (frames,
@@ -19,8 +19,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import pytest
 
-from atari_dqn.replay import Batch, ReplayMemory
-from atari_dqn.samplers import PrioritizedSampler
+from atari_dqn.learning.replay import Batch, ReplayMemory
+from atari_dqn.learning.samplers import PrioritizedSampler
 
 HISTORY = 4
 FRAME_SHAPE = (3, 3)
@@ -534,6 +534,6 @@ def test_memory_footprint_per_transition():
 
 @pytest.mark.parametrize("capacity, streams, shape", [(10_000, 4, (84, 84)), (10_001, 3, (10, 12)), (64, 1, (84, 84))])
 def test_memory_bytes_predicts_what_the_memory_allocates(capacity, streams, shape):
-    from atari_dqn.replay import memory_bytes
+    from atari_dqn.learning.replay import memory_bytes
 
     assert memory_bytes(capacity, streams, shape) == ReplayMemory(capacity, streams, frame_shape=shape).nbytes()

@@ -8,12 +8,12 @@ import subprocess
 import numpy as np
 import pytest
 import torch
-
-from atari_dqn.cli import main
-from atari_dqn.report import iqm, median_of_game_means, stratified_bootstrap_ci
-from atari_dqn.train import Trainer
 from test_plots import _fake_run
 from test_resume import small_config
+
+from atari_dqn.cli import main
+from atari_dqn.runs.train import Trainer
+from atari_dqn.views.report import iqm, median_of_game_means, stratified_bootstrap_ci
 
 
 @pytest.fixture(scope="module")

@@ -14,12 +14,12 @@ import numpy as np
 import pytest
 import torch
 
-from atari_dqn import checkpoint
-from atari_dqn.checkpoint import complete_checkpoints, load_run_checkpoint
 from atari_dqn.config import make_config
 from atari_dqn.errors import UserError
-from atari_dqn.networks import cpu_has_bf16
-from atari_dqn.train import Trainer
+from atari_dqn.learning.networks import cpu_has_bf16
+from atari_dqn.runs import checkpoint
+from atari_dqn.runs.checkpoint import complete_checkpoints, load_run_checkpoint
+from atari_dqn.runs.train import Trainer
 
 
 def small_config(game="catch", **overrides):
@@ -369,9 +369,10 @@ def test_a_full_disk_while_writing_metrics_names_the_file_and_the_intact_checkpo
 
 
 def test_a_replay_memory_larger_than_the_free_memory_is_refused_with_the_fix(tmp_path, capsys, monkeypatch):
-    from atari_dqn import cli, train
+    from atari_dqn import cli
+    from atari_dqn.learning import replay
 
-    monkeypatch.setattr(train, "available_memory_bytes", lambda: 3 * 2**30)
+    monkeypatch.setattr(replay, "available_memory_bytes", lambda: 3 * 2**30)
     code = cli.main(["train", "--game", "catch", "--run-dir", str(tmp_path / "r"), "--no-progress", "--device", "cpu",
                      "--frames", "400"])  # short, should the check ever let it start
     out, err = capsys.readouterr()
@@ -379,7 +380,7 @@ def test_a_replay_memory_larger_than_the_free_memory_is_refused_with_the_fix(tmp
     assert "replay memory 1,000,000 transitions (7.06 GB)" in out
     assert "needs 7.06 GB" in err and "3.22 GB available" in err and "--set replay_capacity_steps=" in err
     fits = int(err.split("replay_capacity_steps=")[1].split()[0].replace("_", ""))
-    assert 0 < fits and train.memory_bytes(fits, 4) + train.HEADROOM_BYTES <= 3 * 2**30
+    assert 0 < fits and replay.memory_bytes(fits, 4) + replay.HEADROOM_BYTES <= 3 * 2**30
     assert not (tmp_path / "r" / "config.json").exists()
 
 

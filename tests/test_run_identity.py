@@ -11,13 +11,14 @@ import pytest
 
 import atari_dqn
 import atari_dqn.api
+import atari_dqn.runs.start
 from atari_dqn import api
-from atari_dqn.checkpoint import complete_checkpoints
 from atari_dqn.cli import main
 from atari_dqn.config import RUN_FORMAT, config_from_dict, load_config, make_config, save_config
 from atari_dqn.errors import UserError
-from atari_dqn.rundata import load_run
-from atari_dqn.runlock import LOCK_NAME
+from atari_dqn.runs.checkpoint import complete_checkpoints
+from atari_dqn.runs.rundata import load_run
+from atari_dqn.runs.runlock import LOCK_NAME
 
 
 class _Started(Exception):
@@ -57,7 +58,7 @@ def no_training(monkeypatch):
         def resume(cls, *args, **kwargs):
             raise _Started
 
-    monkeypatch.setattr(atari_dqn.api, "Trainer", Stand_in)
+    monkeypatch.setattr(atari_dqn.runs.start, "Trainer", Stand_in)
 
 
 def _snapshot(directory: Path) -> dict[str, bytes]:

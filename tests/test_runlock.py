@@ -1,4 +1,4 @@
-"""One process per run directory (atari_dqn.runlock), and what train does around it."""
+"""One process per run directory (atari_dqn.runs.runlock), and what train does around it."""
 
 import os
 import signal
@@ -9,11 +9,12 @@ import pytest
 
 import atari_dqn
 import atari_dqn.api
-import atari_dqn.train
+import atari_dqn.runs.start
+import atari_dqn.runs.train
 from atari_dqn.cli import main
 from atari_dqn.config import make_config, save_config
 from atari_dqn.errors import UserError
-from atari_dqn.runlock import LOCK_NAME, RunLock
+from atari_dqn.runs.runlock import LOCK_NAME, RunLock
 
 
 def test_a_second_lock_on_the_same_directory_is_refused_until_the_first_is_released(tmp_path):
@@ -53,7 +54,7 @@ def holder(tmp_path, cli_env):
     (run / "checkpoints").mkdir(parents=True)
     (run / "train.csv").write_text("frames\n1\n")
     _mark_as_run(run)
-    code = ("import sys, time; from atari_dqn.runlock import RunLock; RunLock(sys.argv[1]).acquire(); "
+    code = ("import sys, time; from atari_dqn.runs.runlock import RunLock; RunLock(sys.argv[1]).acquire(); "
             "print('locked', flush=True); time.sleep(120)")
     proc = subprocess.Popen([sys.executable, "-c", code, str(run)], env=cli_env, stdout=subprocess.PIPE, text=True)
     assert proc.stdout.readline().strip() == "locked"
@@ -65,7 +66,7 @@ def holder(tmp_path, cli_env):
 @pytest.mark.parametrize("extra", [["--force"], []])
 def test_train_refuses_a_run_directory_in_use_and_touches_nothing(holder, monkeypatch, capsys, extra):
     run, proc = holder
-    monkeypatch.setattr(atari_dqn.api, "Trainer", lambda *a, **k: pytest.fail("started a second run"))
+    monkeypatch.setattr(atari_dqn.runs.start, "Trainer", lambda *a, **k: pytest.fail("started a second run"))
     assert main(["train", "--game", "catch", "--device", "cpu", "--run-dir", str(run), *extra]) == 2
     err = capsys.readouterr().err
     assert f"in use by another atari-dqn process (pid {proc.pid})" in err and len(err.splitlines()) == 1
@@ -87,7 +88,7 @@ def test_a_killed_holder_leaves_no_stale_lock(holder, monkeypatch):
     def trainer(config, run_dir, device, progress=True, tensorboard=True):
         raise _Recorded
 
-    monkeypatch.setattr(atari_dqn.api, "Trainer", trainer)
+    monkeypatch.setattr(atari_dqn.runs.start, "Trainer", trainer)
     with pytest.raises(_Recorded):
         main(["train", "--game", "catch", "--device", "cpu", "--run-dir", str(run), "--force"])
     assert not (run / "train.csv").exists() and not (run / "checkpoints").exists()
@@ -123,7 +124,7 @@ def test_force_removes_a_linked_checkpoints_dir_as_a_link_and_keeps_its_target(t
     def trainer(config, run_dir, device, progress=True, tensorboard=True):
         raise _Recorded
 
-    monkeypatch.setattr(atari_dqn.api, "Trainer", trainer)
+    monkeypatch.setattr(atari_dqn.runs.start, "Trainer", trainer)
     with pytest.raises(_Recorded):
         main(["train", "--game", "catch", "--device", "cpu", "--run-dir", str(run), "--force"])
     assert not (run / "checkpoints").exists() and (elsewhere / "000000001000000").is_dir()
@@ -139,7 +140,7 @@ def test_force_refuses_when_the_old_run_cannot_be_removed(tmp_path, monkeypatch,
         raise PermissionError(13, "Permission denied", str(path))
 
     monkeypatch.setattr(shutil, "rmtree", failing_rmtree)
-    monkeypatch.setattr(atari_dqn.api, "Trainer", lambda *a, **k: pytest.fail("started over a partly removed run"))
+    monkeypatch.setattr(atari_dqn.runs.start, "Trainer", lambda *a, **k: pytest.fail("started over a partly removed run"))
     assert main(["train", "--game", "catch", "--device", "cpu", "--run-dir", str(run), "--force"]) == 2
     err = capsys.readouterr().err
     assert "cannot remove" in err and "checkpoints" in err and len(err.splitlines()) == 1

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from atari_dqn import runstore
-from atari_dqn.checkpoint import complete_checkpoints
+from atari_dqn.runs.checkpoint import complete_checkpoints
+from atari_dqn.sweep import runstore
 
 ray = pytest.importorskip("ray", reason="ray is installed by `make test` (the test extra)")
 
@@ -122,7 +122,7 @@ def test_the_store_writes_nowhere_outside_the_sweep(tmp_path, store, bad):
 
 
 def test_a_node_shares_the_sweep_directory_only_if_it_reads_the_drivers_token(tmp_path):
-    from atari_dqn.sweep import Transport
+    from atari_dqn.sweep.driver import Transport
 
     token = runstore.write_token(tmp_path)
     assert runstore.write_token(tmp_path) == token, "kept across restarts"

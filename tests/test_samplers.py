@@ -1,4 +1,4 @@
-"""Tests for the samplers (atari_dqn.samplers): the sum tree, and proportional prioritized replay
+"""Tests for the samplers (atari_dqn.learning.samplers): the sum tree, and proportional prioritized replay
 over the frame-once memory (Schaul et al. 2016): draw frequencies, importance weights, priority
 updates of exactly the sampled slots, slots leaving the tree when overwritten, files round trips."""
 
@@ -9,8 +9,8 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from atari_dqn.replay import ReplayMemory
-from atari_dqn.samplers import PrioritizedSampler, SumTree, UniformSampler, make_sampler
+from atari_dqn.learning.replay import ReplayMemory
+from atari_dqn.learning.samplers import PrioritizedSampler, SumTree, UniformSampler, make_sampler
 
 FRAME = (6, 6)
 HISTORY = 4

@@ -1,11 +1,11 @@
-"""Tests for atari_dqn.schedules: the linear (Nature) and exponential (report) epsilon decays, in agent steps."""
+"""Tests for atari_dqn.learning.schedules: the linear (Nature) and exponential (report) epsilon decays, in agent steps."""
 
 import math
 
 import pytest
 
 from atari_dqn.config import FIELDS, make_config
-from atari_dqn.schedules import SCHEDULES, epsilon_at, exponential_epsilon, linear_epsilon, training_epsilon
+from atari_dqn.learning.schedules import SCHEDULES, epsilon_at, exponential_epsilon, linear_epsilon, training_epsilon
 
 START, END, DECAY = 1.0, 0.1, 1_000_000
 GRID = list(range(0, 2 * DECAY + 1, DECAY // 40))
@@ -153,7 +153,7 @@ def test_report_epsilon_decays_geometrically_over_the_same_span():
 
 
 def test_priority_beta_rises_from_its_start_to_its_end_over_the_anneal_steps():
-    from atari_dqn.schedules import priority_beta
+    from atari_dqn.learning.schedules import priority_beta
 
     config = make_config("prioritized", {"replay_start_steps": 1_000, "priority_beta_anneal_steps": 4_000})
     assert [priority_beta(config, s) for s in (0, 1_000, 3_000, 5_000, 9_000)] == pytest.approx([0.4, 0.4, 0.7, 1, 1])

@@ -1,11 +1,11 @@
-"""Tests for atari_dqn.scores: the packaged reference table and comparisons with it."""
+"""Tests for atari_dqn.envs.scores: the packaged reference table and comparisons with it."""
 
 import dataclasses
 
 import pytest
 
-from atari_dqn.games import all_games
-from atari_dqn.scores import comparison_lines, human_normalized, reference_scores
+from atari_dqn.envs.games import all_games
+from atari_dqn.envs.scores import comparison_lines, human_normalized, reference_scores
 
 
 def test_demon_attack_matches_csv():
@@ -84,7 +84,7 @@ def test_comparison_lines_for_unknown_game():
 
 
 def test_atari100k_table_against_the_published_der_by_hand():
-    from atari_dqn.scores import atari100k_reference, atari100k_table
+    from atari_dqn.envs.scores import atari100k_reference, atari100k_table
 
     pong, krull = atari100k_reference("pong"), atari100k_reference("krull")
     assert (pong.random, pong.human, pong.der, pong.der_runs) == (-20.7, 14.6, -19.3, 5)

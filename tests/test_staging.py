@@ -1,4 +1,4 @@
-"""The staged update (atari_dqn.staging and the agent's staged path): the minibatch copied into
+"""The staged update (atari_dqn.learning.staging and the agent's staged path): the minibatch copied into
 fixed tensors, the update run on them, and on a CUDA device captured as a CUDA graph.
 
 On the CPU the staged path must give exactly the eager path's numbers (it only changes where
@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 import torch
 
-from atari_dqn.agent import GRAPH_WARMUP_UPDATES, Agent
 from atari_dqn.config import make_config
-from atari_dqn.replay import Batch
-from atari_dqn.staging import MinibatchStage
+from atari_dqn.learning.agent import GRAPH_WARMUP_UPDATES, Agent
+from atari_dqn.learning.replay import Batch
+from atari_dqn.learning.staging import MinibatchStage
 
 CPU = torch.device("cpu")
 
@@ -76,8 +76,8 @@ def test_staged_update_gives_the_eager_updates_numbers(preset, weighted):
 
 def test_a_cuda_agent_captures_its_update_unless_it_draws_random_numbers():
     """Which updates would be captured, decided for a CUDA device without needing one."""
-    from atari_dqn.agent import captures_update
-    from atari_dqn.networks import build_network
+    from atari_dqn.learning.agent import captures_update
+    from atari_dqn.learning.networks import build_network
 
     for preset, expect in [("nature", True), ("double", True), ("c51", True), ("mdqn", True), ("noisy", False),
                            ("iqn", False), ("rainbow", False)]:

@@ -1,4 +1,4 @@
-"""DQN's successors as switches (atari_dqn.agent targets, networks, samplers, presets):
+"""DQN's successors as switches (atari_dqn.learning.agent targets, networks, samplers, presets):
 hand-computed targets, the weighted loss, gradient clipping, noisy acting, and every preset
 learning Catch and surviving a stop and resume on a real ROM bit for bit."""
 
@@ -12,14 +12,14 @@ import numpy as np
 import pytest
 import torch
 
-from atari_dqn import envs
-from atari_dqn.agent import Agent
 from atari_dqn.config import AGENT_SUMMARIES, PRESETS, make_config
+from atari_dqn.envs import ale as envs
+from atari_dqn.envs.toy import CatchVectorEnv
 from atari_dqn.errors import UserError
-from atari_dqn.evaluate import evaluate
-from atari_dqn.replay import Batch
-from atari_dqn.toy import CatchVectorEnv
-from atari_dqn.train import Trainer
+from atari_dqn.learning.agent import Agent
+from atari_dqn.learning.replay import Batch
+from atari_dqn.runs.evaluate import evaluate
+from atari_dqn.runs.train import Trainer
 
 CPU = torch.device("cpu")
 SUCCESSORS = ["double", "dueling", "prioritized", "noisy", "mdqn", "c51", "qrdqn", "iqn", "rainbow", "dopamine-rainbow",

@@ -1,4 +1,4 @@
-"""`atari-dqn sweep` (atari_dqn.sweep): games x agents x seeds through real Ray on this machine.
+"""`atari-dqn sweep` (atari_dqn.sweep.driver): games x agents x seeds through real Ray on this machine.
 
 Catch runs of 500 agent steps keep each Ray sweep to seconds of training; Ray's own start costs
 a few seconds more. Every test stops the Ray processes it started.
@@ -18,10 +18,11 @@ from pathlib import Path
 import pytest
 import torch
 
-from atari_dqn import runstore, sweep
-from atari_dqn.checkpoint import complete_checkpoints, load_run_checkpoint
 from atari_dqn.cli import main
 from atari_dqn.errors import UserError
+from atari_dqn.runs.checkpoint import complete_checkpoints, load_run_checkpoint
+from atari_dqn.sweep import driver as sweep
+from atari_dqn.sweep import runstore
 
 ray = pytest.importorskip("ray", reason="ray is installed by `make test` (the test extra)")
 

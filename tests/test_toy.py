@@ -1,11 +1,11 @@
-"""Tests for the built-in Catch game (atari_dqn.toy)."""
+"""Tests for the built-in Catch game (atari_dqn.envs.toy)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from atari_dqn.toy import CatchVectorEnv
+from atari_dqn.envs.toy import CatchVectorEnv
 
 GRID = 8
 CELL = 10

@@ -10,15 +10,14 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 
-from atari_dqn.checkpoint import complete_checkpoints, model_training
 from atari_dqn.config import make_config
-from atari_dqn.evaluate import evaluate
-from atari_dqn.networks import cpu_has_bf16
-from atari_dqn.toy import CatchVectorEnv
-from atari_dqn.train import Trainer
+from atari_dqn.envs.toy import CatchVectorEnv
+from atari_dqn.learning.networks import cpu_has_bf16
+from atari_dqn.runs.checkpoint import complete_checkpoints, model_training
+from atari_dqn.runs.evaluate import evaluate
+from atari_dqn.runs.train import Trainer
 
 
 def catch_config(**overrides):
@@ -234,9 +233,9 @@ def test_frames_that_are_not_whole_steps_of_the_envs_say_they_round_up(tmp_path,
 def test_eval_and_inspect_refuse_a_model_of_another_game_than_game(tmp_path, capsys):
     import torch
 
-    from atari_dqn.checkpoint import save_model
     from atari_dqn.cli import main
-    from atari_dqn.networks import build_network
+    from atari_dqn.learning.networks import build_network
+    from atari_dqn.runs.checkpoint import save_model
 
     config = make_config("nature", {"game": "catch"})
     model = tmp_path / "m.safetensors"

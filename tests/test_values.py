@@ -1,4 +1,4 @@
-"""The value heads (atari_dqn.values) and the network parts they need: C51's projection worked
+"""The value heads (atari_dqn.learning.values) and the network parts they need: C51's projection worked
 by hand and against Algorithm 1's loop, the quantile Huber loss against its formula, IQN's
 fractions and cosine embedding, and each head wired through the agent and the network."""
 
@@ -8,11 +8,17 @@ import numpy as np
 import pytest
 import torch
 
-from atari_dqn.agent import Agent
 from atari_dqn.config import make_config
-from atari_dqn.networks import QNetwork, TauEmbedding
-from atari_dqn.replay import Batch
-from atari_dqn.values import CategoricalValue, ImplicitQuantileValue, QuantileValue, ScalarValue, quantile_huber_loss
+from atari_dqn.learning.agent import Agent
+from atari_dqn.learning.networks import QNetwork, TauEmbedding
+from atari_dqn.learning.replay import Batch
+from atari_dqn.learning.values import (
+    CategoricalValue,
+    ImplicitQuantileValue,
+    QuantileValue,
+    ScalarValue,
+    quantile_huber_loss,
+)
 
 CPU = torch.device("cpu")
 

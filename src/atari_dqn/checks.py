@@ -17,9 +17,12 @@ import numbers
 import os
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from atari_dqn.errors import UserError
+
+if TYPE_CHECKING:
+    import torch
 
 MAX_SEED = 2**31 - 1  # the range every generator of a run takes
 FRAME_SHAPE = (84, 84)  # one preprocessed screen
@@ -204,3 +207,18 @@ def _check_shape(shape: tuple[int, ...], want: tuple[int, ...], name: str) -> No
         raise _line(name, f"expected a batch of shape {expected}, got shape {tuple(shape)}{hint}")
     if shape[0] == 0:
         raise _line(name, f"an empty batch: expected shape {expected} with K >= 1")
+
+
+def device(name: str | torch.device = "auto") -> torch.device:
+    """`auto` is a CUDA GPU when there is one, else the CPU; `cuda` without a GPU is refused."""
+    import torch
+
+    if isinstance(name, torch.device):
+        return name
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise UserError("--device cuda: no CUDA GPU is available on this machine (use --device cpu or auto)")
+    if name not in ("cpu", "cuda"):
+        raise UserError(f"unknown device {name!r}; use auto, cpu or cuda")
+    return torch.device(name)

@@ -247,31 +247,14 @@ def _done(result) -> int:
     return result.exit_code
 
 
-def _check_writable(path: Path, out_flag: str = "--out FILE") -> None:
-    """Before a long evaluation: fail now, not after it, if its result cannot be written (`out_flag`:
-    how the command is told another place, `--out FILE` for eval, `--out DIR` for inspect)."""
-    import os
-
-    parent = path.parent
-    if path.is_dir() or not parent.is_dir() or not os.access(parent, os.W_OK) \
-            or (path.exists() and not os.access(path, os.W_OK)):
-        raise UserError(f"cannot write the result to {path}; pass {out_flag} in a writable place")
-
-
-def eval_path(path: Path, protocol: str, epsilon: float, episodes: int, seed: int) -> Path:
-    """Where `eval` writes its result: one file per protocol, epsilon, episode count and seed, in the
-    run directory or beside the model file, so that no evaluation overwrites another."""
-    name = f"eval-{protocol}-eps{epsilon:g}-{episodes}ep-seed{seed}.json"
-    return path / name if path.is_dir() else path.with_name(f"{path.stem}.{name}")
-
-
 def cmd_eval(args: argparse.Namespace) -> int:
     from atari_dqn import api
-    from atari_dqn import evaluate as evaluation
-    from atari_dqn.files import write_text
-    from atari_dqn.games import display_name
-    from atari_dqn.progress import EpisodeLines, sigint_deferred
-    from atari_dqn.scores import DER_PUBLISHED, atari100k_reference, comparison, comparison_lines, human_normalized
+    from atari_dqn.envs.games import display_name
+    from atari_dqn.envs.scores import DER_PUBLISHED, atari100k_reference, comparison_lines, human_normalized
+    from atari_dqn.files import check_writable
+    from atari_dqn.runs.evaluate import EvalInterrupted, evaluate_run
+    from atari_dqn.runs.progress import EpisodeLines
+    from atari_dqn.runs.rundir import eval_path
 
     path: Path = args.run
     policy = api.load_policy(path, device=_device(args.device), game=args.game)
@@ -280,7 +263,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     epsilon = config.eval_epsilon if args.epsilon is None else args.epsilon
     protocol = args.protocol or config.protocol
     out_path = args.out or eval_path(path, protocol, epsilon, episodes, args.seed)
-    _check_writable(out_path)
+    check_writable(out_path)  # before the first line: a result that cannot be written is all it says
     trained = ", ".join(f"{v:,} {unit}" for v, unit in ((policy.frames, "frames"), (policy.updates, "updates"))
                         if v is not None) or "training length not recorded"
     print(f"weights: {policy.source} ({trained})")
@@ -288,35 +271,19 @@ def cmd_eval(args: argparse.Namespace) -> int:
         print(f"  ({policy.note})")
     print(f"{display_name(config.game)}: {episodes:,} episode{'s' if episodes != 1 else ''}, epsilon {epsilon}, "
           f"protocol {protocol}, seed {args.seed}", flush=True)
-    weights = {"path": str(policy.source), "frames": policy.frames, "updates": policy.updates, "note": policy.note}
-    finished: dict[int, tuple[float, int]] = {}  # episode index -> (score, length in frames), as they end
     lines = EpisodeLines(episodes)
-
-    def ended(index: int, score: float, length_frames: int) -> None:
-        with sigint_deferred():  # a Ctrl-C keeps exactly the episodes it printed
-            finished[index] = (score, length_frames)
-            lines.line(f"  episode {index + 1:3d}: score {score:10.1f}  ({length_frames:,} frames)")
-
     try:
-        result = evaluation.evaluate(policy.network, config, episodes=episodes, epsilon=epsilon, seed=args.seed,
-                                     protocol=protocol, device=policy.device, on_episode=ended)
-    except KeyboardInterrupt:
+        result, out_path = evaluate_run(
+            path, policy, episodes=episodes, epsilon=epsilon, protocol=protocol, seed=args.seed, out=out_path,
+            on_episode=lambda i, score, frames: lines.line(f"  episode {i + 1:3d}: score {score:10.1f}  "
+                                                           f"({frames:,} frames)"))
+    except EvalInterrupted as stop:
         lines.close()
-        if not finished:
-            print(f"atari-dqn: interrupted before any of the {episodes:,} episodes ended; nothing written",
-                  file=sys.stderr)
-            return 130
-        partial = evaluation.partial_path(out_path)
-        kept = evaluation.partial_result(config, protocol=protocol, epsilon=epsilon, seed=args.seed,
-                                         episodes=episodes, finished=finished)
-        try:
-            write_text(partial, json.dumps({**kept, "weights": weights}, indent=2) + "\n")
-        except OSError as e:
-            print(f"atari-dqn: interrupted after {len(finished):,} of {episodes:,} episodes; cannot write "
-                  f"{partial}: {e.strerror or e}", file=sys.stderr)
-            return 130
-        print(f"atari-dqn: interrupted after {len(finished):,} of {episodes:,} episodes; wrote {partial}",
-              file=sys.stderr)
+        if not stop.finished:
+            said = f"interrupted before any of the {episodes:,} episodes ended; nothing written"
+        else:
+            said = f"{stop}; " + (f"wrote {stop.partial}" if stop.partial else stop.error)
+        print(f"atari-dqn: {said}", file=sys.stderr)
         return 130
     finally:
         lines.close()
@@ -326,18 +293,13 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if result.protocol["name"] == "atari100k" and (der := atari100k_reference(config.game)) is not None:
         print(f"{DER_PUBLISHED} after 100k agent steps: {der.der:g} (mean of {der.der_runs} runs); "
               f"human-normalized {human_normalized(der.der, der):.1f}%")
-    try:
-        write_text(out_path, json.dumps({**result.to_dict(), "weights": weights,
-                                         "comparison": comparison(result.mean, config.game)}, indent=2) + "\n")
-    except OSError as e:
-        raise UserError(f"cannot write {out_path}: {e.strerror}") from None
     print(f"wrote {out_path}")
     return 0
 
 
 def cmd_games(args: argparse.Namespace) -> int:
-    from atari_dqn.games import TOY_GAME, all_games, display_name
-    from atari_dqn.scores import reference_scores
+    from atari_dqn.envs.games import TOY_GAME, all_games, display_name
+    from atari_dqn.envs.scores import reference_scores
 
     for rom_id in all_games():
         mark = "" if reference_scores(rom_id) else "   (no reference scores)"
@@ -349,14 +311,14 @@ def cmd_games(args: argparse.Namespace) -> int:
 def _runs_and_out(args: argparse.Namespace, name: str):
     """The runs `plot` and `report` read, and where they write: --out, else RUN/NAME for one run
     and NAME/ here for several."""
-    from atari_dqn.rundata import load_run
+    from atari_dqn.runs.rundata import load_run
 
     runs = [load_run(path) for path in args.runs]
     return runs, args.out or (args.runs[0] / name if len(args.runs) == 1 else Path(name))
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
-    from atari_dqn.plots import plot_runs
+    from atari_dqn.views.plots import plot_runs
 
     runs, out = _runs_and_out(args, "plots")
     try:
@@ -374,8 +336,9 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
 def cmd_inspect(args: argparse.Namespace) -> int:
     from atari_dqn import api
-    from atari_dqn.inspection import RecordingInterrupted, record, write_outputs, write_partial
-    from atari_dqn.progress import EpisodeLines
+    from atari_dqn.files import check_writable
+    from atari_dqn.runs.progress import EpisodeLines
+    from atari_dqn.views.inspection import RecordingInterrupted, record, write_outputs, write_partial
 
     policy = api.load_policy(args.run, device=_device(args.device), game=args.game)
     out = args.out or (args.run / "inspect" if args.run.is_dir() else args.run.with_name(f"{args.run.stem}.inspect"))
@@ -383,7 +346,7 @@ def cmd_inspect(args: argparse.Namespace) -> int:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise UserError(f"cannot write to {out}: {e.strerror or e}; pass --out DIR in a writable place") from None
-    _check_writable(out / "inspect.json", "--out DIR")
+    check_writable(out / "inspect.json", "--out DIR")
     episodes = args.episodes
     print(f"weights: {policy.source}", flush=True)
     lines = EpisodeLines(episodes)
@@ -430,7 +393,7 @@ def cmd_inspect(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from atari_dqn.report import write_report
+    from atari_dqn.views.report import write_report
 
     runs, out = _runs_and_out(args, "report")
     try:
@@ -442,8 +405,8 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    from atari_dqn import sweep
     from atari_dqn.config import parse_overrides
+    from atari_dqn.sweep import driver as sweep
 
     if args.ray is not None:
         sweep.check_address(args.ray)
@@ -496,8 +459,8 @@ def cmd_agents(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from atari_dqn.bench import format_report, run_bench
-    from atari_dqn.games import normalize_game
+    from atari_dqn.envs.games import normalize_game
+    from atari_dqn.runs.bench import format_report, run_bench
 
     report = run_bench(normalize_game(args.game), device=_device(args.device), num_envs=args.envs,
                        seconds=args.seconds, preset=args.preset,
@@ -507,15 +470,15 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    from atari_dqn.api import _is_model_file, _load_weights
-    from atari_dqn.checkpoint import save_weights
+    from atari_dqn.runs.checkpoint import is_model_file, save_weights
+    from atari_dqn.runs.policy import load_weights
 
     if not args.run.is_dir():
         raise UserError(f"export: {args.run} is not a run directory")
-    if args.out.is_symlink() or (args.out.exists() and not (args.out.is_file() and _is_model_file(args.out))):
+    if args.out.is_symlink() or (args.out.exists() and not (args.out.is_file() and is_model_file(args.out))):
         raise UserError(f"export: {args.out} exists and is not an atari-dqn model file; nothing was written "
                         f"(choose another file name, or remove it first)")
-    tensors, config, num_actions, _, frames, updates, _ = _load_weights(args.run)
+    tensors, config, num_actions, _, frames, updates, _ = load_weights(args.run)
     try:
         save_weights(args.out, tensors, config, num_actions, frames=frames, updates=updates)
     except OSError as e:

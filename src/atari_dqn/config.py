@@ -10,15 +10,14 @@ from __future__ import annotations
 import dataclasses
 import decimal
 import difflib
-import math
 import json
+import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from atari_dqn.errors import UserError
-from atari_dqn.replay import min_slots_per_stream
 
 MAX_FRAMES = 10**12  # a bound on training lengths: 5,000 times the paper's 200M frames
 
@@ -27,6 +26,11 @@ def _f(default: Any, help: str, *, min: float | None = None, max: float | None =
        choices: tuple[str, ...] | None = None) -> Any:
     return field(default=default, metadata={"help": help, "min": min, "max": max, "choices": choices})
 
+
+def min_slots_per_stream(history: int, n_step: int = 1) -> int:
+    """The fewest slots a replay stream needs: one whole stack, an n-step window after it, and the
+    frame being written."""
+    return history + n_step + 1
 
 @dataclass
 class Config:

@@ -89,3 +89,12 @@ def open_append(path: Path, truncate_to: int | None = None) -> IO[str]:
     except BaseException:
         os.close(fd)
         raise
+
+
+def check_writable(path: Path, out_flag: str = "--out FILE") -> None:
+    """Before a long evaluation: fail now, not after it, if its result cannot be written (`out_flag`:
+    how the command is told another place, `--out FILE` for eval, `--out DIR` for inspect)."""
+    parent = path.parent
+    if path.is_dir() or not parent.is_dir() or not os.access(parent, os.W_OK) \
+            or (path.exists() and not os.access(path, os.W_OK)):
+        raise UserError(f"cannot write the result to {path}; pass {out_flag} in a writable place")

@@ -152,7 +152,7 @@ class ScreenTwin:
 def action_names(game: str) -> list[str]:
     """ALE's names of the game's minimal action set, in the order the agent's outputs use."""
     if game == "catch":
-        from atari_dqn.toy import ACTION_NAMES
+        from atari_dqn.envs.toy import ACTION_NAMES
 
         return list(ACTION_NAMES)
     import ale_py
@@ -182,7 +182,7 @@ def make_env(config: Config, num_envs: int, *, evaluation: bool = False, protoco
     """The env a run trains on (or evaluates on, with the protocol's episode cap)."""
     proto = PROTOCOLS[protocol or config.protocol]
     if config.game == "catch":
-        from atari_dqn.toy import CatchVectorEnv
+        from atari_dqn.envs.toy import CatchVectorEnv
 
         return CatchVectorEnv(num_envs, history_frames=config.history_frames)
     return AtariEnv(config.game, num_envs, protocol=proto,

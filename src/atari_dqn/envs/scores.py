@@ -6,10 +6,10 @@ import csv
 import statistics
 from dataclasses import dataclass
 from functools import cache
-from typing import Any
 from importlib import resources
+from typing import Any
 
-from atari_dqn.games import display_name
+from atari_dqn.envs.games import display_name
 
 BASELINES = "57-game no-op baselines"
 

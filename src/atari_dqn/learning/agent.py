@@ -35,11 +35,11 @@ import torch
 import torch.nn.functional as F
 
 from atari_dqn.config import Config
-from atari_dqn.networks import QNetwork, build_network
-from atari_dqn.optimizers import IMPLEMENTATION_KEYS, check_state, make_optimizer
-from atari_dqn.replay import Batch
-from atari_dqn.staging import MinibatchStage
-from atari_dqn.values import ValueHead
+from atari_dqn.learning.networks import QNetwork, build_network
+from atari_dqn.learning.optimizers import IMPLEMENTATION_KEYS, check_state, make_optimizer
+from atari_dqn.learning.replay import Batch
+from atari_dqn.learning.staging import MinibatchStage
+from atari_dqn.learning.values import ValueHead
 
 # Eager updates on the staged tensors before the update is captured as a CUDA graph (they warm up
 # the kernels and the allocator, as torch's graph capture asks).

@@ -36,7 +36,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from atari_dqn.values import ScalarValue, ValueHead, make_value
+from atari_dqn.learning.values import ScalarValue, ValueHead, make_value
 
 HIDDEN_UNITS = 512
 

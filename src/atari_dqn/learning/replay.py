@@ -26,7 +26,9 @@ from typing import Any
 
 import numpy as np
 
-from atari_dqn.samplers import UniformSampler, tree_leaves
+from atari_dqn.config import Config, min_slots_per_stream
+from atari_dqn.errors import UserError
+from atari_dqn.learning.samplers import UniformSampler, make_sampler, tree_leaves
 
 _SLOT_ARRAYS = ("actions", "rewards", "terminal", "valid", "final")
 
@@ -43,11 +45,6 @@ class Batch:
     streams: np.ndarray  # (B,) int64, where each sample lies (for its new priority)
     slots: np.ndarray  # (B,) int64
     weights: np.ndarray | None = None  # (B,) float32 importance weights; None: all 1 (uniform sampling)
-
-
-def min_slots_per_stream(history: int, n_step: int = 1) -> int:
-    """The fewest slots a stream needs: one whole stack, an n-step window after it, and the frame being written."""
-    return history + n_step + 1
 
 
 def memory_bytes(capacity_steps: int, num_streams: int, frame_shape: tuple[int, int] = (84, 84), *,
@@ -311,3 +308,41 @@ def _read_npy(zf: zipfile.ZipFile, name: str, shape: tuple[int, ...] | None, dty
         if got != array.nbytes or f.read(1):  # the extra read also makes zipfile check the CRC
             raise ValueError(f"replay record {name}: holds {'more' if got == array.nbytes else 'less'} data than its header declares")
     return array
+
+
+def make_replay(config: Config, num_streams: int) -> ReplayMemory:
+    """The run's replay memory: frame-once storage, n-step returns, and the sampler the config names."""
+    slots = config.replay_capacity_steps // num_streams * num_streams
+    return ReplayMemory(config.replay_capacity_steps, num_streams, history=config.history_frames, gamma=config.gamma,
+                        n_step=config.n_step, seed=config.seed,
+                        sampler=make_sampler(config.replay, slots, config.priority_alpha, config.priority_epsilon))
+
+
+def available_memory_bytes() -> int | None:
+    """The memory Linux says new allocations can get without swapping (MemAvailable); None elsewhere."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+HEADROOM_BYTES = 2**30  # the networks, the envs and Python itself, beside the replay memory
+
+
+def check_memory(config: Config) -> None:
+    """Refuse a replay memory this machine cannot hold: numpy reserves it lazily, so without this
+    a run would start and be killed hours later, when the memory fills up."""
+    need = memory_bytes(config.replay_capacity_steps, config.num_envs, prioritized=config.replay == "prioritized")
+    available = available_memory_bytes()
+    if available is None or need + HEADROOM_BYTES <= available:
+        return
+    per_transition = memory_bytes(10**6, 1) / 10**6
+    fits = int(max(0, available - HEADROOM_BYTES) * 0.9 / per_transition) // 10_000 * 10_000
+    fix = (f"--set replay_capacity_steps={fits:_} fits (the paper's is 1_000_000)" if fits >= 10_000
+           else "this machine cannot hold a useful replay memory")
+    raise UserError(f"the replay memory of {config.replay_capacity_steps:,} transitions needs {need / 1e9:.2f} GB "
+                    f"and this machine has {available / 1e9:.2f} GB available; free memory, or: {fix}")

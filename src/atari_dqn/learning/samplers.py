@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 if TYPE_CHECKING:
-    from atari_dqn.replay import ReplayMemory
+    from atari_dqn.learning.replay import ReplayMemory
 
 
 def tree_leaves(size: int) -> int:

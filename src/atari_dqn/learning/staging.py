@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from atari_dqn.replay import Batch
+from atari_dqn.learning.replay import Batch
 
 _FIELDS = {"states": torch.uint8, "actions": torch.int64, "returns": torch.float32,
            "discounts": torch.float32, "next_states": torch.uint8, "weights": torch.float32}

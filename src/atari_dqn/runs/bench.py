@@ -25,11 +25,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from atari_dqn.agent import Agent
+from atari_dqn.learning.agent import Agent
 from atari_dqn.config import Config, make_config
-from atari_dqn.envs import make_env
-from atari_dqn.replay import ReplayMemory
-from atari_dqn.samplers import PrioritizedSampler
+from atari_dqn.envs.ale import make_env
+from atari_dqn.learning.replay import ReplayMemory
+from atari_dqn.learning.samplers import PrioritizedSampler
 
 BENCH_BATCH = 32
 
@@ -54,7 +54,7 @@ def _rate(fn: Callable[[], int], seconds: float, warmup: int = 3,
 
 
 def _random_replay(config: Config, capacity: int, fill_steps: int, rng: np.random.Generator) -> ReplayMemory:
-    from atari_dqn.train import make_replay
+    from atari_dqn.learning.replay import make_replay
 
     replay = make_replay(config.replace(replay_capacity_steps=capacity, replay_start_steps=min(
         capacity, config.replay_start_steps), batch_size=min(config.batch_size, capacity)), config.num_envs)
@@ -88,7 +88,7 @@ def train_steps_per_s(config: Config, device: torch.device, seconds: float, warm
     """Agent steps per second of the real training loop (acting, env, replay, updates at the
     config's replay ratio) once learning has started: `warmup_steps` random steps first, then
     about `seconds` of training, in a temporary run directory with a 100k-step memory."""
-    from atari_dqn.train import Trainer
+    from atari_dqn.runs.train import Trainer
 
     k = config.num_envs
     loop_config = config.replace(replay_capacity_steps=100_000, replay_start_steps=warmup_steps,
@@ -144,7 +144,7 @@ def run_bench(game: str, *, device: torch.device, num_envs: int | None = None, s
     env.close()
 
     # Replay memory: bytes per transition at full Nature size (allocated, not touched), sampling.
-    from atari_dqn.train import make_replay
+    from atari_dqn.learning.replay import make_replay
 
     say(f"  measuring the replay memory: its bytes at {config.replay_capacity_steps:,} agent steps, and "
         f"drawing minibatches of {BENCH_BATCH}")

@@ -25,6 +25,7 @@ from safetensors.torch import save as save_safetensors
 
 from atari_dqn.config import Config, config_from_dict
 from atari_dqn.errors import UserError
+from atari_dqn.runs.rundir import CHECKPOINTS_DIR
 from atari_dqn.files import atomic_write, current_umask, fsync_dir, fsync_file
 
 MODEL_FORMAT = "atari-dqn-model-1"
@@ -142,7 +143,6 @@ def load_model(path: Path) -> tuple[dict[str, torch.Tensor], Config, int]:
 
 
 # --------------------------------------------------------------------------- run checkpoints
-CHECKPOINTS_DIR = "checkpoints"
 STATE_FILE = "state.pt"
 REPLAY_FILE = "replay.npz"
 
@@ -255,3 +255,12 @@ def load_run_checkpoint(run_dir: Path, warn: Callable[[str], None] = print) -> t
         replay = directory / REPLAY_FILE
         return state, (replay if replay.exists() else None), directory
     raise UserError(f"no checkpoint in {Path(run_dir) / CHECKPOINTS_DIR} could be loaded (newest {skipped[0]})")
+
+
+def is_model_file(path: Path) -> bool:
+    """Whether `path` is an atari-dqn model file: safetensors whose header says so (only the header is read)."""
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            return (f.metadata() or {}).get("format") == MODEL_FORMAT
+    except (SafetensorError, OSError, ValueError):
+        return False

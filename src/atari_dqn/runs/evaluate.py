@@ -19,18 +19,22 @@ actions' values tie to within that rounding.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 
 from atari_dqn.config import Config
-from atari_dqn.envs import PROTOCOLS, episode_seeds, make_env
+from atari_dqn.envs.ale import PROTOCOLS, episode_seeds, make_env
 from atari_dqn.errors import UserError
-from atari_dqn.networks import QNetwork
+from atari_dqn.learning.networks import QNetwork
+
+if TYPE_CHECKING:
+    from atari_dqn.runs.policy import Policy
 
 MAX_EVAL_ENVS = 8
 EPSILON_STREAM = 2  # the ε draws and random actions of an evaluation episode: default_rng([seed, 2, i])
@@ -108,12 +112,6 @@ def choose_actions(network: QNetwork, observations: np.ndarray, epsilon: float, 
     return actions
 
 
-def partial_path(path: Path) -> Path:
-    """Where an interrupted evaluation writes the episodes it finished: `partial-` + the result's name,
-    beside it (no `eval-*.json` glob, so no report or sweep takes it for a result)."""
-    return path.with_name(f"partial-{path.name}")
-
-
 def partial_result(config: Config, *, protocol: str, epsilon: float, seed: int, episodes: int,
                    finished: dict[int, tuple[float, int]]) -> dict[str, Any]:
     """What an interrupted evaluation keeps: the episodes that ended (`finished`: index -> (score,
@@ -183,3 +181,66 @@ def evaluate(network: QNetwork, config: Config, *, episodes: int, epsilon: float
         network.train(was_training)
     return EvalResult(game=config.game, protocol=proto.to_dict(), epsilon=epsilon, seed=seed,
                       scores=scores, lengths_frames=lengths)
+
+
+class EvalInterrupted(Exception):
+    """Ctrl-C during `evaluate_run`: `finished` episodes had ended; their partial result is in
+    `partial` (None when none had, or when it could not be written: `error` says why)."""
+
+    def __init__(self, episodes: int, finished: int, partial: Path | None, error: str | None = None) -> None:
+        super().__init__(f"interrupted after {finished:,} of {episodes:,} episodes")
+        self.episodes, self.finished, self.partial, self.error = episodes, finished, partial, error
+
+
+def evaluate_run(path: Path, policy: Policy, *, episodes: int | None = None, epsilon: float | None = None,
+                 protocol: str | None = None, seed: int = 0, out: Path | None = None,
+                 on_episode: Callable[[int, float, int], None] | None = None) -> tuple[EvalResult, Path]:
+    """Evaluate `policy`, loaded from `path` (a run directory or a model file), with the preset's
+    episodes, epsilon and protocol where None, and write the result to `out` (default: `rundir.eval_path`
+    in the run directory or beside the model file); returns the result and that path.
+
+    The file holds the scores, the weights' source and training length, and the comparison with the
+    published scores. Ctrl-C keeps the finished episodes in `rundir.partial_path(out)` and raises
+    EvalInterrupted; a result that cannot be written raises UserError naming the file, before any
+    episode is played where it can be told."""
+    from atari_dqn.envs.scores import comparison
+    from atari_dqn.files import check_writable, write_text
+    from atari_dqn.runs.progress import sigint_deferred
+    from atari_dqn.runs.rundir import eval_path, partial_path
+
+    config = policy.config
+    episodes = episodes or config.eval_episodes
+    epsilon = config.eval_epsilon if epsilon is None else epsilon
+    protocol = protocol or config.protocol
+    out = out or eval_path(path, protocol, epsilon, episodes, seed)
+    check_writable(out)
+    weights = {"path": str(policy.source), "frames": policy.frames, "updates": policy.updates, "note": policy.note}
+    finished: dict[int, tuple[float, int]] = {}  # episode index -> (score, length in frames), as they end
+
+    def ended(index: int, score: float, length_frames: int) -> None:
+        with sigint_deferred():  # a Ctrl-C keeps exactly the episodes `on_episode` was told of
+            finished[index] = (score, length_frames)
+            if on_episode is not None:
+                on_episode(index, score, length_frames)
+
+    try:
+        result = evaluate(policy.network, config, episodes=episodes, epsilon=epsilon, seed=seed, protocol=protocol,
+                          device=policy.device, on_episode=ended)
+    except KeyboardInterrupt:
+        if not finished:
+            raise EvalInterrupted(episodes, 0, None) from None
+        partial = partial_path(out)
+        kept = partial_result(config, protocol=protocol, epsilon=epsilon, seed=seed, episodes=episodes,
+                              finished=finished)
+        try:
+            write_text(partial, json.dumps({**kept, "weights": weights}, indent=2) + "\n")
+        except OSError as e:
+            raise EvalInterrupted(episodes, len(finished), None, f"cannot write {partial}: {e.strerror or e}") \
+                from None
+        raise EvalInterrupted(episodes, len(finished), partial) from None
+    try:
+        write_text(out, json.dumps({**result.to_dict(), "weights": weights,
+                                    "comparison": comparison(result.mean, config.game)}, indent=2) + "\n")
+    except OSError as e:
+        raise UserError(f"cannot write {out}: {e.strerror}") from None
+    return result, out

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from atari_dqn.files import open_append
+from atari_dqn.runs.rundir import TENSORBOARD_DIR, log_path
 
 EPISODE_FIELDS = ("frames", "steps", "updates", "env", "score", "length_frames")
 TRAIN_FIELDS = ("frames", "steps", "updates", "loss", "mean_q", "heldout_max_q", "epsilon", "frames_per_s")
@@ -62,7 +63,7 @@ class MetricsWriter:
         """With `resume_from` (a checkpoint's `offsets()` and frame count), rows logged after that
         checkpoint are removed first, so a resumed run appends exactly where the checkpoint was."""
         offsets = (resume_from or {}).get("offsets", {})
-        self._files = {name: _Csv(run_dir / f"{name}.csv", fields, offsets.get(name))
+        self._files = {name: _Csv(log_path(run_dir, name), fields, offsets.get(name))
                        for name, fields in (("episodes", EPISODE_FIELDS), ("train", TRAIN_FIELDS),
                                             ("evals", EVAL_FIELDS))}
         self._episodes, self._train, self._evals = self._files.values()
@@ -71,7 +72,7 @@ class MetricsWriter:
             from torch.utils.tensorboard import SummaryWriter
 
             purge = None if resume_from is None else int(resume_from["frames"])
-            self._tb = SummaryWriter(str(run_dir / "tensorboard"), purge_step=purge)
+            self._tb = SummaryWriter(str(run_dir / TENSORBOARD_DIR), purge_step=purge)
 
     def _scalars(self, prefix: str, row: dict[str, Any], skip: tuple[str, ...]) -> None:
         if self._tb is not None:

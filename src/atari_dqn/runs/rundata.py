@@ -18,7 +18,8 @@ import numpy as np
 
 from atari_dqn.config import Config, config_from_dict
 from atari_dqn.errors import UserError
-from atari_dqn.metrics import EPISODE_FIELDS, EVAL_FIELDS, TRAIN_FIELDS
+from atari_dqn.runs.metrics import EPISODE_FIELDS, EVAL_FIELDS, TRAIN_FIELDS
+from atari_dqn.runs.rundir import CONFIG_FILE, log_path
 
 
 @dataclass
@@ -73,7 +74,7 @@ def read_columns(path: Path, fields: tuple[str, ...]) -> tuple[dict[str, np.ndar
 def load_run(path: str | Path) -> RunData:
     """Read the run in `path`; UserError (one line) if it is not a run directory."""
     path = Path(path)
-    config_file = path / "config.json"
+    config_file = path / CONFIG_FILE
     if not path.is_dir():
         raise UserError(f"{path} is not a run directory")
     try:
@@ -86,7 +87,7 @@ def load_run(path: str | Path) -> RunData:
         raise UserError(f"{config_file}: {e}") from None
     run = RunData(path, config)
     for name, fields in (("episodes", EPISODE_FIELDS), ("train", TRAIN_FIELDS), ("evals", EVAL_FIELDS)):
-        columns, skipped = read_columns(path / f"{name}.csv", fields)
+        columns, skipped = read_columns(log_path(path, name), fields)
         setattr(run, name, columns)
         run.skipped_rows += skipped
     return run

@@ -14,8 +14,7 @@ import os
 from pathlib import Path
 
 from atari_dqn.errors import UserError
-
-LOCK_NAME = ".lock"
+from atari_dqn.runs.rundir import LOCK_FILE as LOCK_NAME
 
 
 class RunLock:

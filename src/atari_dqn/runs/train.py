@@ -23,32 +23,20 @@ from typing import Any, NoReturn
 import numpy as np
 import torch
 
-from atari_dqn import checkpoint
-from atari_dqn.agent import Agent
+from atari_dqn.runs import checkpoint, rundir
+from atari_dqn.learning.agent import Agent
 from atari_dqn.config import Config, config_from_dict, save_config
-from atari_dqn.envs import PROTOCOLS, VectorEnv, episode_seeds, make_env, restore_episodes
+from atari_dqn.envs.ale import PROTOCOLS, VectorEnv, episode_seeds, make_env, restore_episodes
 from atari_dqn.errors import UserError
-from atari_dqn.evaluate import evaluate
-from atari_dqn.games import normalize_game
+from atari_dqn.runs.evaluate import evaluate
+from atari_dqn.envs.games import normalize_game
 from atari_dqn.files import write_text
-from atari_dqn.metrics import MetricsWriter
-from atari_dqn.progress import Progress
-from atari_dqn.replay import Batch, ReplayMemory, memory_bytes
-from atari_dqn.samplers import make_sampler
-from atari_dqn.schedules import priority_beta, training_epsilon
+from atari_dqn.runs.metrics import MetricsWriter
+from atari_dqn.runs.progress import Progress
+from atari_dqn.learning.replay import Batch, check_memory, make_replay
+from atari_dqn.runs.state import Counters, as_tuples, check_state
+from atari_dqn.learning.schedules import priority_beta, training_epsilon
 
-MODEL_NAME = "model.safetensors"
-
-
-@dataclass
-class Counters:
-    """Where a run stands, in each unit."""
-
-    steps: int = 0  # agent steps (transitions), summed over envs
-    updates: int = 0  # gradient updates
-    episodes: int = 0  # finished training episodes
-    learn_start_steps: int = 0  # learning (re)starts at this agent step: the replay start, or a refill
-    learn_start_updates: int = 0  # updates done when it (re)started
 
 
 @dataclass
@@ -101,11 +89,6 @@ class StopFlag:
         return self.signal_name is not None
 
 
-def _as_tuples(value: Any) -> Any:
-    """random.setstate wants the tuples that a round trip through a checkpoint may turn into lists."""
-    return tuple(_as_tuples(v) for v in value) if isinstance(value, (list, tuple)) else value
-
-
 class Trainer:
     """One training run in `run_dir`; `Trainer.resume(run_dir)` continues one from its checkpoint."""
 
@@ -115,7 +98,7 @@ class Trainer:
                  state_file: Path | None = None) -> None:
         self.config = config
         self.run_dir = Path(run_dir)
-        for name in (checkpoint.CHECKPOINTS_DIR, "tensorboard"):  # written into, so never through a link
+        for name in (rundir.CHECKPOINTS_DIR, rundir.TENSORBOARD_DIR):  # written into, so never through a link
             if (self.run_dir / name).is_symlink():
                 raise UserError(f"{self.run_dir / name} is a symbolic link; atari-dqn does not write through "
                                 f"links (remove it, or start the run again with --force)")
@@ -153,7 +136,7 @@ class Trainer:
         else:  # first, so that a checkpoint that cannot be resumed leaves the run's files untouched
             self._load_state(resume_state, replay_file, state_file)
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        save_config(config, self.run_dir / "config.json", num_actions=self.env.num_actions)
+        save_config(config, self.run_dir / rundir.CONFIG_FILE, num_actions=self.env.num_actions)
         self.metrics = MetricsWriter(self.run_dir, tensorboard=tensorboard,
                                      resume_from=None if resume_state is None else resume_state["metrics"])
 
@@ -460,7 +443,7 @@ class Trainer:
             if self.replay.sampler.prioritized:
                 self.replay.sampler.load_state_dict(state["sampler"])
             torch.set_rng_state(state["torch_rng"])
-            random.setstate(_as_tuples(state["python_rng"]))
+            random.setstate(as_tuples(state["python_rng"]))
             self.heldout = None if state["heldout"] is None else state["heldout"].numpy()
             episodes = state["episodes"]
             self.score = episodes["score"].numpy().copy()
@@ -525,135 +508,9 @@ class Trainer:
 
     def save_model(self) -> None:
         try:
-            checkpoint.save_model(self.run_dir / MODEL_NAME, self.agent.online, self.config, self.env.num_actions,
+            checkpoint.save_model(self.run_dir / rundir.MODEL_FILE, self.agent.online, self.config, self.env.num_actions,
                                   frames=self.frames, updates=self.counters.updates)
-            write_text(self.run_dir / "summary.json", json.dumps({
+            write_text(self.run_dir / rundir.SUMMARY_FILE, json.dumps({
                 "frames": self.frames, **self.counters.__dict__, "protocol": self.protocol.to_dict()}, indent=2) + "\n")
         except OSError as e:
-            raise self.write_failed(e.filename or str(self.run_dir / MODEL_NAME), e) from None
-
-
-def make_replay(config: Config, num_streams: int) -> ReplayMemory:
-    """The run's replay memory: frame-once storage, n-step returns, and the sampler the config names."""
-    slots = config.replay_capacity_steps // num_streams * num_streams
-    return ReplayMemory(config.replay_capacity_steps, num_streams, history=config.history_frames, gamma=config.gamma,
-                        n_step=config.n_step, seed=config.seed,
-                        sampler=make_sampler(config.replay, slots, config.priority_alpha, config.priority_epsilon))
-
-
-def available_memory_bytes() -> int | None:
-    """The memory Linux says new allocations can get without swapping (MemAvailable); None elsewhere."""
-    try:
-        with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except (OSError, ValueError, IndexError):
-        pass
-    return None
-
-
-HEADROOM_BYTES = 2**30  # the networks, the envs and Python itself, beside the replay memory
-
-
-def check_memory(config: Config) -> None:
-    """Refuse a replay memory this machine cannot hold: numpy reserves it lazily, so without this
-    a run would start and be killed hours later, when the memory fills up."""
-    need = memory_bytes(config.replay_capacity_steps, config.num_envs, prioritized=config.replay == "prioritized")
-    available = available_memory_bytes()
-    if available is None or need + HEADROOM_BYTES <= available:
-        return
-    per_transition = memory_bytes(10**6, 1) / 10**6
-    fits = int(max(0, available - HEADROOM_BYTES) * 0.9 / per_transition) // 10_000 * 10_000
-    fix = (f"--set replay_capacity_steps={fits:_} fits (the paper's is 1_000_000)" if fits >= 10_000
-           else "this machine cannot hold a useful replay memory")
-    raise UserError(f"the replay memory of {config.replay_capacity_steps:,} transitions needs {need / 1e9:.2f} GB "
-                    f"and this machine has {available / 1e9:.2f} GB available; free memory, or: {fix}")
-
-
-def check_state(state: Any, config: Config, source: Path | None, num_actions: int | None = None, *,
-                weights_only: bool = False) -> None:
-    """Refuse, in one line naming `source`, a checkpoint state whose parts are not what a run of
-    `config` writes (types, shapes, ranges), so that a crafted or damaged file fails here rather
-    than as a traceback (or a hang) later in the loop. `weights_only`: check only what playing
-    the online network needs (its weights, the action count and the counters)."""
-    where = f"{source}: " if source is not None else ""
-
-    def fail(what: str) -> NoReturn:
-        raise UserError(f"{where}the checkpoint {what}")
-
-    def tensor(value: Any, name: str, kinds: str, shape: tuple[int, ...]) -> torch.Tensor:
-        if not isinstance(value, torch.Tensor):
-            fail(f"entry {name} is a {type(value).__name__}, not a tensor")
-        if value.dtype.is_complex or value.dtype.is_floating_point != (kinds == "f") or \
-                (kinds == "u8" and value.dtype != torch.uint8) or tuple(value.shape) != shape:
-            fail(f"entry {name} is a {value.dtype} tensor of shape {tuple(value.shape)}, expected {shape}")
-        return value
-
-    def count(value: Any, name: str, high: int = 2**62) -> int:
-        if type(value) is not int or not 0 <= value <= high:
-            fail(f"entry {name} is {value!r}, not a count in [0, {high}]")
-        return value
-
-    if not isinstance(state, dict):
-        fail("is not a mapping")
-    needed = ("config", "num_actions", "counters", "agent") + (() if weights_only else (
-        "replay_rng", "torch_rng", "python_rng", "heldout", "episodes", "recent_scores", "accumulators", "metrics"))
-    missing = [key for key in needed if key not in state]
-    if missing:
-        fail(f"lacks {', '.join(missing)}")
-    count(state["num_actions"], "num_actions", 18)
-    if num_actions is not None and state["num_actions"] != num_actions:
-        raise UserError(f"{where}the checkpoint has {state['num_actions']} actions, the game {config.game} "
-                        f"has {num_actions}")
-    counters = state["counters"]
-    fields = {"steps", "updates"} if weights_only else set(Counters.__dataclass_fields__)
-    if not isinstance(counters, dict) or not fields <= set(counters) or (not weights_only and set(counters) != fields):
-        fail(f"counters are not {sorted(fields)}")
-    for key in sorted(fields):
-        count(counters[key], f"counters.{key}")
-    agent = state["agent"]
-    parts = {"online"} if weights_only else {"online", "target", "optimizer", "rng"}
-    if not isinstance(agent, dict) or not parts <= set(agent):
-        fail(f"agent entry lacks one of {', '.join(sorted(parts))}")
-    for name in sorted(parts & {"online", "target"}):
-        weights = agent[name]
-        if not isinstance(weights, dict) or not all(isinstance(v, torch.Tensor) for v in weights.values()):
-            fail(f"agent.{name} is not a mapping of tensors")
-    if weights_only:
-        return
-    k, frame = config.num_envs, (config.history_frames, 84, 84)
-    if state["heldout"] is not None:
-        tensor(state["heldout"], "heldout", "u8", (config.heldout_states, *frame))
-    episodes = state["episodes"]
-    if not isinstance(episodes, dict):
-        fail("episodes entry is not a mapping")
-    tensor(episodes.get("obs"), "episodes.obs", "u8", (k, *frame))
-    tensor(episodes.get("score"), "episodes.score", "f", (k,))
-    for name in ("lives", "length", "index"):
-        tensor(episodes.get(name), f"episodes.{name}", "i", (k,))
-    cap = config.max_episode_frames // config.action_repeat_frames + 2
-    length, index = episodes["length"], episodes["index"]
-    if int(length.min()) < 0 or int(length.max()) > cap or int(index.min()) < 0:
-        fail("episode lengths or indices are out of range")
-    actions = episodes.get("actions")
-    if not isinstance(actions, torch.Tensor) or actions.dtype != torch.uint8 or actions.dim() != 2 \
-            or actions.shape[0] != k or not max(1, int(length.max())) <= actions.shape[1] <= cap:
-        fail("episodes.actions does not fit the episode lengths")
-    if int(actions.max()) >= state["num_actions"]:
-        fail("episodes.actions holds actions the game does not have")
-    scores = state["recent_scores"]
-    if not isinstance(scores, list) or len(scores) > 100 or not all(type(v) in (int, float) for v in scores):
-        fail("recent_scores is not a list of at most 100 numbers")
-    accumulators = state["accumulators"]
-    if not isinstance(accumulators, dict):
-        fail("accumulators entry is not a mapping")
-    tensor(accumulators.get("loss_sum"), "accumulators.loss_sum", "f", ())
-    tensor(accumulators.get("q_sum"), "accumulators.q_sum", "f", ())
-    count(accumulators.get("logged_updates"), "accumulators.logged_updates", counters["updates"])
-    metrics = state["metrics"]
-    if not isinstance(metrics, dict) or not isinstance(metrics.get("offsets"), dict):
-        fail("metrics entry lacks its file offsets")
-    count(metrics.get("frames"), "metrics.frames")
-    for name, offset in metrics["offsets"].items():
-        count(offset, f"metrics.offsets.{name}")
+            raise self.write_failed(e.filename or str(self.run_dir / rundir.MODEL_FILE), e) from None

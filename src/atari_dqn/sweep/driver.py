@@ -22,7 +22,6 @@ sends each checkpoint, and at the end the whole run directory, through Ray (`run
 from __future__ import annotations
 
 import contextlib
-import io
 import json
 import os
 import shutil
@@ -35,10 +34,10 @@ from pathlib import Path
 from typing import Any
 
 from atari_dqn.errors import UserError
+from atari_dqn.runs.rundir import SWEEP_ATTEMPTS_FILE as ATTEMPTS_FILE
+from atari_dqn.runs.rundir import SWEEP_DONE_FILE as DONE_FILE
 
 SPEC_FILE = "sweep.json"
-DONE_FILE = "sweep-done.json"
-ATTEMPTS_FILE = "sweep-attempts.jsonl"
 # Aitchison et al. 2022, "Atari-5": the five games whose scores best predict the 57-game median.
 ATARI5 = ("battle_zone", "double_dunk", "name_this_game", "phoenix", "qbert")
 TASK_RETRIES = 3  # times Ray reruns a run whose worker process or node was lost
@@ -105,17 +104,18 @@ def suite_games(suite: str) -> list[str]:
     """The ROM ids of a named suite: atari5, atari100k (26 games) or atari57."""
     import csv
 
-    from atari_dqn.scores import _atari100k
+    from atari_dqn.envs.scores import _atari100k
 
     if suite == "atari5":
         return list(ATARI5)
     if suite == "atari100k":
         return sorted(_atari100k())
     if suite == "atari57":
-        from atari_dqn.games import normalize_game
+        from importlib import resources
 
-        data = Path(__file__).parent / "data" / "atari_scores.csv"
-        with open(data, newline="") as f:
+        from atari_dqn.envs.games import normalize_game
+
+        with resources.files("atari_dqn").joinpath("data", "atari_scores.csv").open(newline="") as f:
             return sorted(normalize_game(row["game"]) for row in csv.DictReader(f) if "57-game" in row["source_notes"])
     raise UserError(f"--suite {suite!r}: choose atari5, atari100k or atari57")
 
@@ -124,7 +124,7 @@ def plan(out: Path, games: list[str], agents: list[str], seeds: list[int], *, fr
          overrides: dict[str, Any] | None = None, device: str = "cpu", suite: str | None = None) -> list[RunSpec]:
     """The sweep's runs, every name and setting checked before anything starts."""
     from atari_dqn.config import PRESETS, make_config
-    from atari_dqn.games import normalize_game
+    from atari_dqn.envs.games import normalize_game
 
     overrides = dict(overrides or {})
     unknown = [a for a in agents if a not in PRESETS]
@@ -187,7 +187,7 @@ class Transport:
     scratch: str | None = None  # where the shipped runs train on their nodes (default: the node's temp dir)
 
     def ships(self, sweep_dir: Path) -> bool:
-        from atari_dqn.runstore import shares_sweep_dir
+        from atari_dqn.sweep.runstore import shares_sweep_dir
 
         return self.mode == "ray" or (self.mode == "auto" and not shares_sweep_dir(sweep_dir, self.token))
 
@@ -195,7 +195,8 @@ class Transport:
 def run_one(spec: RunSpec, control: Any = None, transport: Transport | None = None) -> dict[str, Any]:
     """Train (or resume) and evaluate one run; returns its outcome. Never raises for the run's own
     errors: they come back as {"status": "failed", "reason": one line}."""
-    from atari_dqn import api, runstore
+    from atari_dqn.config import make_config
+    from atari_dqn.sweep import runstore
 
     # Ray's workers block SIGINT; the training loop's stop-with-a-checkpoint needs it delivered
     blocked = signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
@@ -209,7 +210,7 @@ def run_one(spec: RunSpec, control: Any = None, transport: Transport | None = No
         values = {**spec.overrides, "game": spec.game, "seed": spec.seed}
         if spec.frames is not None:
             values["total_frames"] = spec.frames
-        config = api.make_config(spec.agent, **values)
+        config = make_config(spec.agent, values)
         if shipped:
             run_dir.parent.mkdir(parents=True, exist_ok=True)
             runstore.pull(transport.store, spec.name, run_dir)  # a lost node's run goes on from the driver's copy
@@ -237,8 +238,11 @@ def run_one(spec: RunSpec, control: Any = None, transport: Transport | None = No
 
 def _train_and_evaluate(spec: RunSpec, config: Any, run_dir: Path, control: Any,
                         watcher: "_RunWatcher | None") -> dict[str, Any]:
-    from atari_dqn import api, checkpoint, cli
     from atari_dqn.files import write_text
+    from atari_dqn.runs import checkpoint
+    from atari_dqn.runs.evaluate import EvalInterrupted, evaluate_run
+    from atari_dqn.runs.policy import load_policy
+    from atari_dqn.runs.start import resume, train
 
     redone = 0
     if checkpoint.complete_checkpoints(run_dir):  # an earlier attempt (or sweep) left one
@@ -252,24 +256,22 @@ def _train_and_evaluate(spec: RunSpec, config: Any, run_dir: Path, control: Any,
         redone = max(0, reached - resumed_from)
         _append(run_dir / ATTEMPTS_FILE, {"pid": os.getpid(), "resumed_from_frames": resumed_from,
                                           "frames_redone": redone})
-        result = api.resume(run_dir, device=spec.device, progress=False, tensorboard=False)
+        result = resume(run_dir, device=spec.device, progress=False, tensorboard=False)
     else:
         run_dir.mkdir(parents=True, exist_ok=True)
         _append(run_dir / ATTEMPTS_FILE, {"pid": os.getpid(), "resumed_from_frames": 0, "frames_redone": 0})
-        result = api.train(config, run_dir, device=spec.device, force=True, progress=False, tensorboard=False)
+        result = train(config, run_dir, device=spec.device, force=True, progress=False, tensorboard=False)
     if result.stopped_early:
         return {"run": spec.name, "status": "stopped", "frames": result.frames}
     if watcher is not None:
         watcher.evaluating = True
-    error = io.StringIO()
-    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(error):
-        code = cli.main(["eval", str(run_dir), "--device", spec.device])
-    if code == 130:  # asked to stop while evaluating: the next sweep evaluates it again
+    try:  # the preset's evaluation, written where `atari-dqn eval RUN` writes it
+        evaluation, _ = evaluate_run(run_dir, load_policy(run_dir, spec.device))
+    except EvalInterrupted:  # asked to stop while evaluating: the next sweep evaluates it again
         return {"run": spec.name, "status": "stopped", "frames": result.frames}
-    if code != 0:
-        return {"run": spec.name, "status": "failed", "reason": _one_line(error.getvalue()) or "eval failed"}
-    evals = sorted(run_dir.glob("eval-*.json"), key=lambda p: p.stat().st_mtime)
-    score = json.loads(evals[-1].read_text())["mean"]
+    except UserError as e:
+        return {"run": spec.name, "status": "failed", "reason": _one_line(str(e)) or "eval failed"}
+    score = evaluation.mean
     outcome = {"run": spec.name, "status": "done", "frames": result.frames, "score": score,
                "frames_redone": sum(json.loads(line)["frames_redone"]
                                     for line in (run_dir / ATTEMPTS_FILE).read_text().splitlines())}
@@ -516,7 +518,7 @@ def run_sweep(specs: list[RunSpec], out: Path, *, ray_address: str | None = None
                     outcomes[outcome["status"]].append(outcome)
                 return SweepResult(done, failed, stopped, skipped, None, time.monotonic() - start)
         finally:
-            from atari_dqn.runstore import INCOMING_DIR
+            from atari_dqn.sweep.runstore import INCOMING_DIR
 
             ray.shutdown()
             if session is not None:  # a local Ray's session folder: its logs, sockets and spilled objects
@@ -527,8 +529,8 @@ def run_sweep(specs: list[RunSpec], out: Path, *, ray_address: str | None = None
     page = None
     finished = [Path(s.run_dir) for s in specs if (Path(s.run_dir) / DONE_FILE).exists()]
     if report and finished:
-        from atari_dqn.report import write_report
-        from atari_dqn.rundata import load_run
+        from atari_dqn.runs.rundata import load_run
+        from atari_dqn.views.report import write_report
 
         page = write_report([load_run(p) for p in finished], out / "report", warn=lambda m: log(f"report: {m}"))
     return SweepResult(done, failed, stopped, skipped, page, time.monotonic() - start)
@@ -539,7 +541,7 @@ def _transport(ray: Any, out: Path, files: str, node_scratch: str | None) -> Tra
     need it: `ray`, or `auto` on a cluster of more than one node."""
     from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
-    from atari_dqn.runstore import RunStore, write_token
+    from atari_dqn.sweep.runstore import RunStore, write_token
 
     if files == "shared" or (files == "auto" and sum(n["Alive"] for n in ray.nodes()) <= 1):
         return Transport("shared")

@@ -23,9 +23,9 @@ import uuid
 from pathlib import Path, PurePosixPath
 from typing import Any, Iterator
 
-from atari_dqn.checkpoint import CHECKPOINTS_DIR, complete_checkpoints
 from atari_dqn.files import fsync_dir, fsync_file
-from atari_dqn.sweep import DONE_FILE
+from atari_dqn.runs.checkpoint import CHECKPOINTS_DIR, complete_checkpoints
+from atari_dqn.runs.rundir import SWEEP_DONE_FILE as DONE_FILE
 
 CHUNK_BYTES = 16 * 2**20  # the most one actor call carries (Ray keeps it in its object store meanwhile)
 INCOMING_DIR = ".incoming"

@@ -30,18 +30,17 @@ import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
 
-from atari_dqn.api import Policy
+from atari_dqn.envs.ale import PROTOCOLS, ScreenTwin, action_names, make_env
+from atari_dqn.envs.games import display_name
 from atari_dqn.errors import UserError
-from atari_dqn.envs import PROTOCOLS, ScreenTwin, action_names, make_env
-from atari_dqn.evaluate import EpisodeStreams, episode_seed
 from atari_dqn.files import atomic_write, write_text
-from atari_dqn.games import display_name
-from atari_dqn.progress import sigint_deferred
+from atari_dqn.runs.evaluate import EpisodeStreams, episode_seed
+from atari_dqn.runs.policy import Policy
+from atari_dqn.runs.progress import sigint_deferred
 
 FPS = 15  # 60 emulator frames a second, 4 frames an agent step
 

@@ -31,10 +31,10 @@ from typing import Any
 import numpy as np
 
 from atari_dqn.config import make_config
+from atari_dqn.envs.games import display_name
+from atari_dqn.envs.scores import reference_scores
 from atari_dqn.files import write_text
-from atari_dqn.games import display_name
-from atari_dqn.rundata import RunData
-from atari_dqn.scores import reference_scores
+from atari_dqn.runs.rundata import RunData
 
 MOVING_AVERAGE_EPISODES = 100
 GRID_POINTS = 200

@@ -23,11 +23,11 @@ from typing import Any
 import numpy as np
 
 from atari_dqn.config import AGENT_SUMMARIES, PRESETS, make_config
+from atari_dqn.envs.games import display_name
+from atari_dqn.envs.scores import human_normalized, reference_scores
 from atari_dqn.files import write_text
-from atari_dqn.games import display_name
-from atari_dqn.plots import plot_runs
-from atari_dqn.rundata import RunData
-from atari_dqn.scores import human_normalized, reference_scores
+from atari_dqn.runs.rundata import RunData
+from atari_dqn.views.plots import plot_runs
 
 INSPECT_FILES = ("extremes.png", "value-trace.png", "tsne.png", "saliency.png", "episode.mp4")
 BOOTSTRAP_REPS = 2000
