@@ -1,0 +1,142 @@
+"""Starting a run and continuing one: what `atari-dqn train` and `train --resume` do (and
+`api.train`, `api.resume`, a sweep's tasks), with the run directory's checks, lock and --force."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+
+from atari_dqn import checks
+from atari_dqn.config import Config
+from atari_dqn.errors import UserError
+from atari_dqn.runs import rundir
+from atari_dqn.runs.checkpoint import STATE_FILE, complete_checkpoints, is_model_file, load_checkpoint
+from atari_dqn.runs.runlock import RunLock
+from atari_dqn.runs.stopping import TrainResult
+from atari_dqn.runs.train import Trainer
+
+Log = Callable[[str], None]
+
+
+def _quiet(message: str) -> None:
+    pass
+
+
+def train(config: Config, run_dir: str | Path | None = None, *, device: str | torch.device = "auto",
+          force: bool = False, progress: bool = True, tensorboard: bool = True, log: Log = _quiet) -> TrainResult:
+    """Train a new run of `config` in `run_dir` (default `rundir.default_run_dir(config)`).
+
+    `run_dir` may be new, empty, or a run directory (`run_directory_kind`). One that holds a run is
+    refused unless `force`, which removes what that run wrote (nothing else) completely first, or
+    refuses if it cannot; `resume` continues one. A folder of other files is refused, `force` or
+    not, and nothing in it is touched. Another process training in the same directory is refused.
+    `log` receives the start line.
+    """
+    config = checks.config(config)
+    run_dir = rundir.default_run_dir(config) if run_dir is None else checks.path(run_dir, "run_dir")
+    force, progress, tensorboard = (checks.flag(force, "force"), checks.flag(progress, "progress"),
+                                    checks.flag(tensorboard, "tensorboard"))
+    if not callable(log):
+        raise UserError(f"log: expected a function of one line (str), got {type(log).__name__}")
+    device = checks.device(device)
+    if run_dir.exists() and not run_dir.is_dir():
+        raise UserError(f"--run-dir {run_dir} is a file, not a directory")
+    created = not run_dir.exists()
+    if not created and run_directory_kind(run_dir) == "foreign":  # before the lock: it writes its pid file
+        raise UserError(not_a_run_message(run_dir))
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise UserError(f"cannot create run directory {run_dir}: {e.strerror}") from None
+    with RunLock(run_dir):  # refuses while another process trains here
+        kind = run_directory_kind(run_dir)  # again: under the lock, what it holds stays as it is now
+        if kind == "foreign":
+            raise UserError(not_a_run_message(run_dir))
+        if kind == "run":
+            if not force:
+                raise UserError(existing_run_message(run_dir))
+            rundir.clear_run_dir(run_dir)
+        log(start_line(config, device, run_dir))
+        for warning in config.warnings():
+            log(f"warning: {warning}")
+        return Trainer(config, run_dir, device, progress=progress, tensorboard=tensorboard).run()
+
+
+def start_line(config: Config, device: torch.device, run_dir: Path) -> str:
+    """What a new run says first: game, preset, length in both units, device, replay memory size."""
+    from atari_dqn.envs.games import display_name
+    from atari_dqn.learning.replay import memory_bytes
+
+    gigabytes = memory_bytes(config.replay_capacity_steps, config.num_envs,
+                             prioritized=config.replay == "prioritized") / 1e9
+    frames = config.run_frames
+    rounded = "" if frames == config.total_frames else (
+        f" (--frames {config.total_frames:,} rounded up to whole steps of the {config.num_envs} envs together, "
+        f"{config.num_envs * config.action_repeat_frames} frames each)")
+    return (f"training {display_name(config.game)} ({config.preset} agent, {config.protocol} protocol) for "
+            f"{frames:,} frames{rounded} ({frames // config.action_repeat_frames:,} agent steps) "
+            f"on {device}, {config.num_envs} envs, replay memory {config.replay_capacity_steps:,} transitions "
+            f"({gigabytes:.2f} GB); run directory {run_dir}")
+
+
+def resume(run_dir: str | Path, *, total_frames: int | None = None, device: str | torch.device = "auto",
+           progress: bool = True, tensorboard: bool = True) -> TrainResult:
+    """Continue the run in `run_dir` from its newest checkpoint, exactly; `total_frames` may extend it."""
+    run_dir = checks.path(run_dir, "run_dir")
+    if total_frames is not None:
+        total_frames = checks.frame_count(total_frames, "total_frames")
+    progress, tensorboard = checks.flag(progress, "progress"), checks.flag(tensorboard, "tensorboard")
+    if run_dir.exists() and not run_dir.is_dir():
+        raise UserError(f"--resume {run_dir} is a file, not a run directory")
+    if not run_dir.is_dir():
+        raise UserError(f"--resume {run_dir}: no such run directory")
+    if run_directory_kind(run_dir) == "foreign":
+        raise UserError(f"--resume: {run_dir} is not an atari-dqn run directory (no config.json atari-dqn wrote, "
+                        f"no atari-dqn checkpoint or model): there is nothing here to resume")
+    device = checks.device(device)
+    with RunLock(run_dir):
+        return Trainer.resume(run_dir, device, total_frames=total_frames, progress=progress,
+                              tensorboard=tensorboard).run()
+
+
+# Names a directory may hold and still be trained into as if empty: the run lock's pid file, and
+
+
+def run_directory_kind(run_dir: Path) -> str:
+    """What an existing directory is to `train`: "empty" (nothing but the lock's pid file: train
+    into it), "run" (atari-dqn wrote it: its config.json carries the marker `config.save_config`
+    writes, or, from versions before the marker, it holds an atari-dqn checkpoint or model file,
+    which are read to tell) or "foreign" (anything else: never trained into, forced or resumed)."""
+    try:
+        names = [p.name for p in run_dir.iterdir()]
+    except OSError as e:
+        raise UserError(f"cannot read the directory {run_dir}: {e.strerror or e}") from None
+    if all(name in rundir.NOT_A_RUN_YET for name in names):
+        return "empty"
+    if rundir.marker(run_dir / rundir.CONFIG_FILE) is not None:
+        return "run"
+    if (run_dir / rundir.MODEL_FILE).is_file() and is_model_file(run_dir / rundir.MODEL_FILE):
+        return "run"
+    for directory in reversed(complete_checkpoints(run_dir)):
+        try:
+            load_checkpoint(directory / STATE_FILE)
+            return "run"
+        except UserError:
+            continue
+    return "foreign"
+
+
+def not_a_run_message(run_dir: Path) -> str:
+    return (f"{run_dir} is not an atari-dqn run directory (it holds files atari-dqn did not write: no config.json "
+            f"of a run, no atari-dqn checkpoint or model); nothing in it was touched. Choose another --run-dir, "
+            f"or a new or empty directory")
+
+
+def existing_run_message(run_dir: Path) -> str:
+    if complete_checkpoints(run_dir):
+        return (f"run directory {run_dir} already exists; continue it with --resume {run_dir}, "
+                f"or pass --force to start it again from scratch")
+    return (f"run directory {run_dir} holds a run that saved no checkpoint (it cannot be resumed); "
+            f"pass --force to start it again from scratch, or choose another --run-dir")
