@@ -19,6 +19,7 @@ from atari_dqn.errors import UserError
 from atari_dqn.learning.networks import cpu_has_bf16
 from atari_dqn.runs import checkpoint
 from atari_dqn.runs.checkpoint import complete_checkpoints, load_run_checkpoint
+from atari_dqn.runs.state import capture
 from atari_dqn.runs.train import Trainer
 
 
@@ -155,7 +156,7 @@ def test_a_nan_loss_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path, c
 def test_a_checkpoint_of_another_game_is_refused_in_one_line(tmp_path, cpu):
     trainer = Trainer(small_config(), tmp_path, cpu, progress=False, tensorboard=False)
     trainer.run(until_steps=400)
-    state = trainer.state_dict()
+    state = capture(trainer)
     state["num_actions"] = 18
     checkpoint.save_run_checkpoint(tmp_path, 9_999_999, state, None, keep=3)
     with pytest.raises(UserError) as error:
@@ -387,7 +388,7 @@ def test_a_replay_memory_larger_than_the_free_memory_is_refused_with_the_fix(tmp
 def test_a_resume_that_is_refused_leaves_the_run_s_files_as_they_were(tmp_path, cpu):
     trainer = Trainer(small_config(), tmp_path, cpu, progress=False, tensorboard=False)
     trainer.run(until_steps=400)
-    state = trainer.state_dict()
+    state = capture(trainer)
     state["episodes"]["obs"] = state["episodes"]["obs"] ^ 1  # no replay of the episodes can end there
     directory = checkpoint.save_run_checkpoint(tmp_path, 1_600, state, None, keep=3)
     trainer.run(until_steps=800)  # rows past the checkpoint, as a run killed later leaves them

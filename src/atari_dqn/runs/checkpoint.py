@@ -264,3 +264,33 @@ def is_model_file(path: Path) -> bool:
             return (f.metadata() or {}).get("format") == MODEL_FORMAT
     except (SafetensorError, OSError, ValueError):
         return False
+
+
+def write_failed(run_dir: Path, what: str, error: OSError) -> UserError:
+    """The one line for a file of the run that could not be written (a full disk, most often):
+    what failed and why, which checkpoint is intact, and how to go on once there is room."""
+    import errno
+
+    full = error.errno in (errno.ENOSPC, errno.EDQUOT)
+    cause = "the disk is full" if full else (error.strerror or str(error))
+    last = complete_checkpoints(run_dir)
+    if last:
+        kept = (f"the checkpoint at {int(last[-1].name):,} frames ({last[-1]}) is intact; "
+                f"{'free some space' if full else 'fix that'}, then resume with: "
+                f"atari-dqn train --resume {run_dir}")
+    else:
+        kept = (f"no checkpoint had been saved yet, so the run cannot be resumed; "
+                f"{'free some space' if full else 'fix that'} and start it again")
+    return UserError(f"cannot write {what}: {cause}; {kept}")
+
+
+def replay_fits(run_dir: Path, replay) -> tuple[bool, str]:
+    """Whether the disk could hold `replay`'s frames in a checkpoint even uncompressed (plus 1 GB),
+    and the warning to give once when it could not."""
+    import shutil
+
+    filled = int(min(replay.written.max(), replay.slots_per_stream))
+    need = filled * replay.num_streams * replay.frames[0, 0].nbytes + 2**30
+    free = shutil.disk_usage(run_dir).free
+    return free >= need, (f"warning: {free / 2**30:.1f} GB free in {run_dir}, the replay memory may need "
+                          f"{need / 2**30:.1f} GB: checkpoints are saved without it (a resume will refill it)")

@@ -11,12 +11,15 @@ after that, from the rate measured since learning started.
 from __future__ import annotations
 
 import contextlib
+import copy
 import signal
 import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
-from typing import TextIO
+from typing import Any, TextIO
+
+import numpy as np
 
 
 def _duration(seconds: float) -> str:
@@ -156,3 +159,37 @@ def sigint_deferred() -> Iterator[None]:
         signal.signal(signal.SIGINT, previous)
         if pending and callable(previous):
             previous(*pending[0])
+
+
+def learning_seconds_per_frame(agent: Any, config: Any, num_envs: int, frame_shape: tuple[int, int], *,
+                               weighted: bool, updates: int = 8) -> float:
+    """What learning adds to each frame once it starts (the updates due, and greedy actions), timed
+    on throwaway copies of the networks with a synthetic minibatch: nothing of the run changes.
+    `weighted`: the minibatch carries importance weights (prioritized replay)."""
+    from atari_dqn.learning.replay import Batch
+
+    c, k = config, num_envs
+    agent = copy.deepcopy(agent)
+    rng = np.random.default_rng(0)
+    shape = (c.batch_size, c.history_frames, *frame_shape)
+    batch = Batch(states=rng.integers(0, 256, shape, dtype=np.uint8),
+                  actions=rng.integers(0, agent.num_actions, c.batch_size),
+                  returns=np.zeros(c.batch_size, np.float32), discounts=np.full(c.batch_size, c.gamma, np.float32),
+                  next_states=rng.integers(0, 256, shape, dtype=np.uint8),
+                  streams=np.zeros(c.batch_size, np.int64), slots=np.zeros(c.batch_size, np.int64),
+                  weights=np.ones(c.batch_size, np.float32) if weighted else None)
+    observations = rng.integers(0, 256, (k, *shape[1:]), dtype=np.uint8)
+    for _ in range(3):  # warm-up: the first passes of each shape build their kernels
+        agent.learn(batch)
+        agent.act(observations, 0.0)
+    start = time.perf_counter()
+    for _ in range(updates):
+        loss = agent.learn(batch).loss
+    loss.item()
+    update_s = (time.perf_counter() - start) / updates
+    start = time.perf_counter()
+    for _ in range(updates):
+        agent.act(observations, 0.0)
+    act_s = (time.perf_counter() - start) / updates
+    frames_per_vector_step = k * c.action_repeat_frames
+    return (act_s + update_s * k * c.period_updates / c.update_period_steps) / frames_per_vector_step
