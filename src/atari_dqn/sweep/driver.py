@@ -17,310 +17,45 @@ The runs' files reach the driver's SWEEP_DIR in one of two ways (`--files`, see 
 one machine, or on a cluster whose nodes share SWEEP_DIR's filesystem (NFS), a run writes there
 directly; on a node that does not see SWEEP_DIR it trains in a scratch directory of its own and
 sends each checkpoint, and at the end the whole run directory, through Ray (`runstore`).
+
+The sweep's code: `plan` (the runs, the seeds and suites, sweep.json), `task` (what one run's Ray
+task does), `runstore` (run directories sent through Ray) and this module, the driver (starting
+Ray, submitting and retrying the runs, stopping them, the report). The names that the command
+line and the tests use are all importable from here.
 """
 
 from __future__ import annotations
 
-import contextlib
-import json
 import os
 import shutil
 import signal
 import sys
 import threading
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from atari_dqn.errors import UserError
 from atari_dqn.runs.rundir import SWEEP_ATTEMPTS_FILE as ATTEMPTS_FILE
 from atari_dqn.runs.rundir import SWEEP_DONE_FILE as DONE_FILE
+# the sweep's names, re-exported: the command line and the tests use them from here
+from atari_dqn.sweep.plan import (ATARI5, SPEC_FILE, RunSpec, load_spec, parse_seeds, plan, run_name, save_spec,
+                                  suite_games)
+from atari_dqn.sweep.task import Transport, _last_logged_frames, _one_line, run_one
 
-SPEC_FILE = "sweep.json"
-# Aitchison et al. 2022, "Atari-5": the five games whose scores best predict the 57-game median.
-ATARI5 = ("battle_zone", "double_dunk", "name_this_game", "phoenix", "qbert")
 TASK_RETRIES = 3  # times Ray reruns a run whose worker process or node was lost
 
 
-@dataclass(frozen=True)
-class RunSpec:
-    """One run of a sweep: what `atari-dqn train` would be given. `run_dir` is the run's folder
-    inside SWEEP_DIR, by its name alone (GAME-AGENT-seedN) as sweep.json stores it, so that the
-    sweep means the same runs from whatever folder it is resumed; `run_sweep` makes it absolute."""
-
-    game: str
-    agent: str
-    seed: int
-    run_dir: str
-    frames: int | None = None
-    overrides: dict[str, Any] = field(default_factory=dict)
-    device: str = "cpu"
-
-    @property
-    def name(self) -> str:
-        return Path(self.run_dir).name
-
-    def inside(self, sweep_dir: Path) -> "RunSpec":
-        """This run with `run_dir` the absolute path of its folder in `sweep_dir`; a run that would
-        lie anywhere else (a sweep.json edited to name `../x` or `/elsewhere`) is refused."""
-        sweep_dir = Path(sweep_dir).resolve()
-        if Path(self.run_dir) == sweep_dir / run_name(self.game, self.agent, self.seed):
-            return self  # already there
-        if self.run_dir != run_name(self.game, self.agent, self.seed):
-            raise UserError(f"{sweep_dir / SPEC_FILE}: run {self.run_dir!r} is not the folder "
-                            f"{run_name(self.game, self.agent, self.seed)} of SWEEP_DIR (a sweep writes only "
-                            f"into its own subfolders); use another --out")
-        return replace(self, run_dir=str(sweep_dir / self.run_dir))
-
-
-def run_name(game: str, agent: str, seed: int) -> str:
-    """A sweep's run folder, inside SWEEP_DIR: GAME-AGENT-seedN."""
-    return f"{game}-{agent}-seed{seed}"
-
-
-# ----------------------------------------------------------------- parsing the command line
-def parse_seeds(text: str) -> list[int]:
-    """`0-4`, `0,2,5` or `3` (ranges inclusive) to a sorted list of distinct seeds."""
-    seeds: set[int] = set()
-    try:
-        for part in text.split(","):
-            part = part.strip()
-            if "-" in part:
-                low, high = (int(x) for x in part.split("-", 1))
-                if high < low:
-                    raise ValueError
-                seeds.update(range(low, high + 1))
-            else:
-                seeds.add(int(part))
-    except ValueError:
-        raise UserError(f"--seeds {text!r}: give seeds as 0-4, 0,2,5 or 3") from None
-    if not seeds or min(seeds) < 0:
-        raise UserError(f"--seeds {text!r}: seeds are non-negative integers")
-    return sorted(seeds)
-
-
-def suite_games(suite: str) -> list[str]:
-    """The ROM ids of a named suite: atari5, atari100k (26 games) or atari57."""
-    import csv
-
-    from atari_dqn.envs.scores import _atari100k
-
-    if suite == "atari5":
-        return list(ATARI5)
-    if suite == "atari100k":
-        return sorted(_atari100k())
-    if suite == "atari57":
-        from importlib import resources
-
-        from atari_dqn.envs.games import normalize_game
-
-        with resources.files("atari_dqn").joinpath("data", "atari_scores.csv").open(newline="") as f:
-            return sorted(normalize_game(row["game"]) for row in csv.DictReader(f) if "57-game" in row["source_notes"])
-    raise UserError(f"--suite {suite!r}: choose atari5, atari100k or atari57")
-
-
-def plan(out: Path, games: list[str], agents: list[str], seeds: list[int], *, frames: int | None = None,
-         overrides: dict[str, Any] | None = None, device: str = "cpu", suite: str | None = None) -> list[RunSpec]:
-    """The sweep's runs, every name and setting checked before anything starts."""
-    from atari_dqn.config import PRESETS, make_config
-    from atari_dqn.envs.games import normalize_game
-
-    overrides = dict(overrides or {})
-    unknown = [a for a in agents if a not in PRESETS]
-    if unknown:
-        raise UserError(f"--agents: unknown agent {unknown[0]!r}; choose from {', '.join(PRESETS)}")
-    roms = [g if g == "catch" else normalize_game(g) for g in games]
-    if not roms or not agents:
-        raise UserError("a sweep needs at least one game (--games or --suite) and one agent (--agents)")
-    specs = []
-    for game in roms:
-        for agent in agents:
-            values = {**overrides, "game": game}
-            if suite == "atari100k":
-                values.setdefault("protocol", "atari100k")
-            if frames is not None:
-                values["total_frames"] = frames
-            make_config(agent, values)  # a bad --set or frame count is refused here, once
-            for seed in seeds:
-                specs.append(RunSpec(game, agent, seed, run_name(game, agent, seed), frames,
-                                     {k: v for k, v in values.items() if k not in ("game", "total_frames")}, device))
-    return specs
-
-
-# ----------------------------------------------------------------- one run, inside a Ray task
-def _last_row(run_dir: Path) -> dict[str, str] | None:
-    """train.csv's last complete row, or None before the first."""
-    path = run_dir / "train.csv"
-    try:
-        with open(path, "rb") as f:
-            header = f.readline().decode().strip().split(",")
-            start = max(0, path.stat().st_size - 4096)
-            f.seek(start)
-            pieces = f.read().decode(errors="replace").split("\n")
-    except OSError:
-        return None
-    # the first piece may begin mid-line, and the last follows the last newline (a row being written)
-    rows = [line for line in pieces[1 if start else 0:-1] if line.strip()]
-    values = rows[-1].split(",") if rows else []
-    if len(values) != len(header) or values == header:
-        return None
-    return dict(zip(header, values))
-
-
-def _last_logged_frames(run_dir: Path) -> int:
-    """The frames of train.csv's last row (what an attempt had reached, to the logging period)."""
-    row = _last_row(Path(run_dir))
-    return int(float(row["frames"])) if row else 0
-
-
-@dataclass(frozen=True)
-class Transport:
-    """How a run's files reach the driver's SWEEP_DIR. `shared`: the run writes there itself (one
-    machine, or nodes that mount it). `ray`: it trains in a scratch directory of its node and
-    `store` (a `runstore.RunStore` on the driver's node) receives its checkpoints and files. `auto`:
-    `ray` on the nodes that do not see SWEEP_DIR's token, `shared` on the others."""
-
-    mode: str = "shared"
-    token: str = ""
-    store: Any = None
-    scratch: str | None = None  # where the shipped runs train on their nodes (default: the node's temp dir)
-
-    def ships(self, sweep_dir: Path) -> bool:
-        from atari_dqn.sweep.runstore import shares_sweep_dir
-
-        return self.mode == "ray" or (self.mode == "auto" and not shares_sweep_dir(sweep_dir, self.token))
-
-
-def run_one(spec: RunSpec, control: Any = None, transport: Transport | None = None) -> dict[str, Any]:
-    """Train (or resume) and evaluate one run; returns its outcome. Never raises for the run's own
-    errors: they come back as {"status": "failed", "reason": one line}."""
-    from atari_dqn.config import make_config
-    from atari_dqn.sweep import runstore
-
-    # Ray's workers block SIGINT; the training loop's stop-with-a-checkpoint needs it delivered
-    blocked = signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
-    run_dir = Path(spec.run_dir)
-    shipped = transport is not None and transport.ships(run_dir.parent)
-    if shipped:
-        run_dir = runstore.node_run_dir(transport.scratch, transport.token, spec.name)
-    watcher = _RunWatcher(control, spec.name, run_dir) if control is not None else None
-    shipper = None
-    try:
-        values = {**spec.overrides, "game": spec.game, "seed": spec.seed}
-        if spec.frames is not None:
-            values["total_frames"] = spec.frames
-        config = make_config(spec.agent, values)
-        if shipped:
-            run_dir.parent.mkdir(parents=True, exist_ok=True)
-            runstore.pull(transport.store, spec.name, run_dir)  # a lost node's run goes on from the driver's copy
-            shipper = runstore.CheckpointShipper(transport.store, run_dir, spec.name, config.keep_checkpoints)
-        outcome = _train_and_evaluate(spec, config, run_dir, control, watcher)
-    except UserError as e:
-        outcome = {"run": spec.name, "status": "failed", "reason": _one_line(str(e))}
-    except Exception as e:  # the run's own bug or bad state: reported, the sweep goes on
-        outcome = {"run": spec.name, "status": "failed", "reason": _one_line(f"{type(e).__name__}: {e}")}
-    finally:
-        if watcher is not None:
-            watcher.close()
-        signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
-    if shipper is not None:
-        try:
-            shipper.finish()  # the whole run directory to the driver, then nothing is left on the node
-        except Exception as e:
-            return {"run": spec.name, "status": "failed",
-                    "reason": _one_line(f"could not send {run_dir} to the driver: {type(e).__name__}: {e}")}
-        shutil.rmtree(run_dir, ignore_errors=True)
-        with contextlib.suppress(OSError):  # the sweep's scratch directory, once its last run has left
-            run_dir.parent.rmdir()
-    return outcome
-
-
-def _train_and_evaluate(spec: RunSpec, config: Any, run_dir: Path, control: Any,
-                        watcher: "_RunWatcher | None") -> dict[str, Any]:
-    from atari_dqn.files import write_text
-    from atari_dqn.runs import checkpoint
-    from atari_dqn.runs.evaluate import EvalInterrupted, evaluate_run
-    from atari_dqn.runs.policy import load_policy
-    from atari_dqn.runs.start import resume, train
-
-    redone = 0
-    if checkpoint.complete_checkpoints(run_dir):  # an earlier attempt (or sweep) left one
-        state, _, _ = checkpoint.load_run_checkpoint(run_dir)
-        resumed_from = state["counters"]["steps"] * config.action_repeat_frames
-        reached = _last_logged_frames(run_dir)
-        if control is not None:  # what a lost attempt last reported, past the logs its node took with it
-            import ray
-
-            reached = max(reached, ray.get(control.frames_reached.remote(spec.name)))
-        redone = max(0, reached - resumed_from)
-        _append(run_dir / ATTEMPTS_FILE, {"pid": os.getpid(), "resumed_from_frames": resumed_from,
-                                          "frames_redone": redone})
-        result = resume(run_dir, device=spec.device, progress=False, tensorboard=False)
-    else:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        _append(run_dir / ATTEMPTS_FILE, {"pid": os.getpid(), "resumed_from_frames": 0, "frames_redone": 0})
-        result = train(config, run_dir, device=spec.device, force=True, progress=False, tensorboard=False)
-    if result.stopped_early:
-        return {"run": spec.name, "status": "stopped", "frames": result.frames}
-    if watcher is not None:
-        watcher.evaluating = True
-    try:  # the preset's evaluation, written where `atari-dqn eval RUN` writes it
-        evaluation, _ = evaluate_run(run_dir, load_policy(run_dir, spec.device))
-    except EvalInterrupted:  # asked to stop while evaluating: the next sweep evaluates it again
-        return {"run": spec.name, "status": "stopped", "frames": result.frames}
-    except UserError as e:
-        return {"run": spec.name, "status": "failed", "reason": _one_line(str(e)) or "eval failed"}
-    score = evaluation.mean
-    outcome = {"run": spec.name, "status": "done", "frames": result.frames, "score": score,
-               "frames_redone": sum(json.loads(line)["frames_redone"]
-                                    for line in (run_dir / ATTEMPTS_FILE).read_text().splitlines())}
-    write_text(run_dir / DONE_FILE, json.dumps(outcome) + "\n")  # atomic: it says the run is complete
-    return outcome
-
-
-def _one_line(text: str) -> str:
-    lines = [line.strip() for line in text.strip().splitlines() if line.strip()]
-    return lines[-1] if lines else ""
-
-
-def _append(path: Path, record: dict[str, Any]) -> None:
-    from atari_dqn.files import open_append
-
-    with open_append(path) as f:
-        f.write(json.dumps(record) + "\n")
-
-
-class _RunWatcher:
-    """Tells the sweep's control actor, each second, how far the run has come (from its train.csv),
-    and once the driver asks the runs to stop, sends this process the SIGINT that `atari-dqn train`
-    answers by stopping at the end of the step with a checkpoint."""
-
-    def __init__(self, control: Any, run: str, run_dir: Path, period_s: float = 1.0) -> None:
-        self._control, self._run, self._run_dir = control, run, run_dir
-        self.evaluating = False  # set once training is over: its frames per second are then 0
-        self._period, self._done = period_s, threading.Event()
-        self._thread = threading.Thread(target=self._watch, daemon=True)
-        self._thread.start()
-
-    def _watch(self) -> None:
-        import ray
-
-        signalled = False
-        while not self._done.wait(self._period):
-            row = _last_row(self._run_dir) or {}
-            frames = int(float(row.get("frames") or 0))
-            rate = 0.0 if self.evaluating else float(row.get("frames_per_s") or 0)
-            try:
-                stop = ray.get(self._control.heartbeat.remote(self._run, frames, rate))
-            except Exception:  # the driver (and its actor) is gone: nothing to watch
-                return
-            if stop and not signalled:
-                os.kill(os.getpid(), signal.SIGINT)
-                signalled = True
-
-    def close(self) -> None:
-        self._done.set()
+# ----------------------------------------------------------------- the driver
+@dataclass
+class SweepResult:
+    done: list[dict[str, Any]]
+    failed: list[dict[str, Any]]
+    stopped: list[dict[str, Any]]
+    skipped: list[str]
+    report: Path | None
+    seconds: float
 
 
 class SweepControl:
@@ -343,55 +78,6 @@ class SweepControl:
 
     def status(self) -> dict[str, tuple[int, float]]:
         return dict(self.runs)
-
-
-# ----------------------------------------------------------------- the driver
-@dataclass
-class SweepResult:
-    done: list[dict[str, Any]]
-    failed: list[dict[str, Any]]
-    stopped: list[dict[str, Any]]
-    skipped: list[str]
-    report: Path | None
-    seconds: float
-
-
-def save_spec(out: Path, specs: list[RunSpec]) -> None:
-    """The sweep's runs in SWEEP_DIR/sweep.json, for --resume; a different sweep there is refused."""
-    path = out / SPEC_FILE
-    record = [asdict(replace(s.inside(out), run_dir=s.name)) for s in specs]  # names, relative to SWEEP_DIR
-    if path.exists():
-        try:
-            old = [asdict(s) for s in _specs_of(json.loads(path.read_text()))]
-        except (OSError, ValueError, TypeError, AttributeError):
-            raise UserError(f"{path} is not a sweep file; use another --out") from None
-        if old != record:
-            raise UserError(f"{out} holds another sweep (other games, agents, seeds or settings); "
-                            f"use another --out, or --resume {out} to continue that one")
-        return
-    out.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(record, indent=1) + "\n")
-
-
-def _specs_of(records: Any) -> list[RunSpec]:
-    """sweep.json's records as RunSpecs. Sweeps of atari-dqn 0.2.0 stored each run directory as the
-    path it had from the folder the sweep was started in (`sw/catch/catch-nature-seed0`); a run's
-    folder was always SWEEP_DIR/NAME, so the name alone is what it means."""
-    if not isinstance(records, list):
-        raise ValueError("not a list of runs")
-    specs = [RunSpec(**record) for record in records]
-    return [replace(s, run_dir=Path(s.run_dir).name)
-            if Path(s.run_dir).name == run_name(s.game, s.agent, s.seed) else s for s in specs]
-
-
-def load_spec(out: Path) -> list[RunSpec]:
-    path = out / SPEC_FILE
-    try:
-        return _specs_of(json.loads(path.read_text()))
-    except FileNotFoundError:
-        raise UserError(f"--resume {out}: no sweep there ({SPEC_FILE} is missing)") from None
-    except (OSError, ValueError, TypeError, AttributeError):
-        raise UserError(f"--resume {out}: {path} is not a sweep file") from None
 
 
 def check_address(address: str, timeout_s: float = 5.0) -> None:
