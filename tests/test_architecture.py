@@ -39,7 +39,7 @@ def test_the_package_keeps_every_import_contract():
 
 @pytest.mark.parametrize("file, planted, contract", [
     ("learning/agent.py", "from atari_dqn.runs import rundir", "learning knows nothing of games"),
-    ("runs/train.py", "from atari_dqn.views import plots", "cli and api on top"),
+    ("runs/train.py", "from atari_dqn.views import plots", "cli, commands and api on top"),
     ("views/report.py", "from atari_dqn.runs import train", "views read runs, never the training loop"),
     ("runs/rundir.py", "from atari_dqn.runs import checkpoint", "no import cycle"),
 ])
