@@ -125,3 +125,54 @@ def test_inspect_and_the_heldout_q_work_for_every_value_head(tmp_path, distribut
         q = policy.q_values(arrays[f"{label}_stack"][None])[0]
         assert q.max() == pytest.approx(extremes[label]["max_q"], rel=1e-5, abs=1e-6)
     assert (out / "value-trace.csv").exists() and (out / "tsne.csv").exists()
+
+
+@pytest.mark.parametrize("settings, epsilon", [
+    ({"noisy": True, "noisy_eval": "noise", "epsilon_start": 0.0, "epsilon_end": 0.0}, 0.0),
+    ({"noisy": True, "noisy_eval": "noise", "epsilon_start": 0.0, "epsilon_end": 0.0}, 0.2),
+    ({"distribution": "iqn", "iqn_acting_tau_samples": 1}, 0.0),
+    ({"distribution": "iqn", "iqn_acting_tau_samples": 1}, 0.2),
+], ids=["noisy", "noisy-eps0.2", "iqn", "iqn-eps0.2"])
+def test_inspect_chooses_the_actions_eval_chooses(monkeypatch, settings, epsilon):
+    """A network that draws noise of its own (noisy layers, IQN's acting fractions): inspect and eval
+    with the same seed and ε send the same actions to the env for 200 steps (eval's actions seen at
+    its env's step, one env, so its episodes follow one another as inspect's do)."""
+    from pathlib import Path
+
+    import atari_dqn.runs.evaluate as evaluation
+    from atari_dqn.config import make_config
+    from atari_dqn.learning.networks import build_network
+    from atari_dqn.runs.policy import Policy
+    from atari_dqn.views.inspection import record
+
+    config = make_config("nature", {"game": "catch", "precision": "fp32", **settings})
+    torch.manual_seed(0)
+    network = build_network(config, 3).eval()  # random weights, in eval mode as load_policy gives them
+    with torch.no_grad():
+        out = network.head.out
+        (out.bias_mu if config.noisy else out.bias).zero_()  # no action favoured outright: the noise decides
+    assert network.stochastic
+    policy = Policy(network, config, 3, Path("m.safetensors"), None, None, torch.device("cpu"))
+    recorded = record(policy, episodes=6, epsilon=epsilon, seed=6)
+    assert len(recorded.action) >= 200
+
+    sent: list[int] = []
+    make_env = evaluation.make_env
+
+    def watched_env(*args, **kwargs):
+        env = make_env(*args, **kwargs)
+        step = env.step
+
+        def watched_step(actions):
+            sent.extend(int(a) for a in actions)
+            return step(actions)
+
+        env.step = watched_step
+        return env
+
+    monkeypatch.setattr(evaluation, "MAX_EVAL_ENVS", 1)
+    monkeypatch.setattr(evaluation, "make_env", watched_env)
+    result = evaluation.evaluate(network, config, episodes=6, epsilon=epsilon, seed=6)
+    assert sent[:200] == recorded.action[:200]
+    assert len(set(sent[:200])) > 1  # the network's own noise does choose between actions here
+    assert result.scores == recorded.scores

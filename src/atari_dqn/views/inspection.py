@@ -1,8 +1,8 @@
 """Inside the network: what it valued, where, and why, over evaluation episodes.
 
-`atari-dqn inspect RUN` plays evaluation episodes with the run's protocol and epsilon, recording
-at every agent step the Q of every action, the action taken, the reward and the screen, and
-writes into RUN/inspect (or --out):
+`atari-dqn inspect RUN` plays the evaluation episodes `eval` plays (the run's protocol and epsilon;
+for the same --seed, the actions `eval` chooses), recording at every agent step the Q of every
+action, the action taken, the reward and the screen, and writes into RUN/inspect (or --out):
 - `steps.csv`: one row per agent step of every episode (episode, step, action, reward, V, each Q);
 - `extremes.png` / `extremes.json`: the steps with the highest and the lowest max-Q, each with
   the full-colour screen, the four 84x84 frames the network saw and every action's Q by name
@@ -38,7 +38,7 @@ from atari_dqn.envs.ale import PROTOCOLS, ScreenTwin, action_names, make_env
 from atari_dqn.envs.games import display_name
 from atari_dqn.errors import UserError
 from atari_dqn.files import atomic_write, write_text
-from atari_dqn.runs.evaluate import EpisodeStreams, episode_seed
+from atari_dqn.runs.evaluate import EpisodeStreams, choose_actions, episode_seed
 from atari_dqn.runs.policy import Policy
 from atari_dqn.runs.progress import sigint_deferred
 
@@ -117,29 +117,37 @@ def record(policy: Policy, *, episodes: int, epsilon: float | None = None, seed:
     `on_episode(index, score, agent_steps)` is called as each episode ends (index 0-based). On
     Ctrl-C, RecordingInterrupted carries the recording of the episodes that ended.
 
-    Episode i has eval's env seed and ε draws for episode i, so a network without noise plays the
-    episodes `eval --seed` plays. A noisy network (or IQN) keeps the noise (fractions) it holds for
-    the whole recording, not eval's fresh noise each step: one value function, which the recorded Q
-    values, the saliency and the trace all show."""
+    The actions are eval's: episode i has eval's env seed and its actions come from eval's
+    `choose_actions` with eval's `EpisodeStreams(seed, i)`, so for the same seed and epsilon inspect
+    and `eval --seed` choose the same actions, a noisy network (or IQN) with fresh noise (acting
+    fractions) at every step as eval draws them. What is recorded at each step (the Q values, the
+    last hidden layer, and later the saliency) is one value function for the whole recording: the
+    network as it held when the recording started (a loaded policy: its mean weights, IQN's evenly
+    spaced acting fractions), read by a forward pass of its own that draws nothing. So a noisy
+    network's greedy action is the argmax of that step's noisy Q, which may not be the recorded Q's."""
     config = policy.config
+    network = policy.network
     proto = PROTOCOLS[protocol or config.protocol]
     epsilon = config.eval_epsilon if epsilon is None else epsilon
     env = make_env(config, 1, evaluation=True, protocol=proto.name)
     twin = None if config.game == "catch" else ScreenTwin(config, proto)
     rec = Recording(config.game, action_names(config.game), proto.name, epsilon)
+    was_training = network.training
+    network.eval()  # as `evaluate` plays it
+    held = _HeldValues(network)
     try:
         for index in range(episodes):
             seed_of_episode = episode_seed(seed, index)
-            streams = EpisodeStreams(seed, index)  # eval's episode `index`, draw for draw
+            streams = [EpisodeStreams(seed, index, policy.device)]  # eval's episode `index`, draw for draw
             obs, _ = env.reset(np.array([seed_of_episode]))
             screen = twin.reset(seed_of_episode) if twin else _screen_of(obs[0])
             score, t = 0.0, 0
             while True:
-                explore, random_action = streams.explores(epsilon, policy.num_actions)
+                held.restore()
                 features, q = policy.features_and_q_values(obs)
                 q = q[0]
                 rec.features.append(features[0].astype(np.float16))
-                action = random_action if explore else int(q.argmax())
+                action = int(choose_actions(network, obs, epsilon, _ONE_ENV, streams, policy.device)[0])
                 value = float(q.max())  # the frames are copied only for a new extreme, not every step
                 if rec.highest is None or value > rec.highest.value:
                     rec.highest = Extreme(index, t, q, action, obs[0].copy(), screen)
@@ -166,10 +174,28 @@ def record(policy: Policy, *, episodes: int, epsilon: float | None = None, seed:
         rec.keep_finished()
         raise RecordingInterrupted(rec) from None
     finally:
+        held.restore()  # the saliency (and the caller) see the value function that was recorded
+        network.train(was_training)
         env.close()
         if twin:
             twin.close()
     return rec
+
+
+_ONE_ENV = np.array([0])  # record plays its episodes one after another in one env
+
+
+class _HeldValues:
+    """The buffers acting redraws (noisy layers' noise, IQN's acting fractions) as they were when
+    the recording started, put back before each recorded forward pass and at the end."""
+
+    def __init__(self, network: torch.nn.Module) -> None:
+        self._buffers = [(b, b.clone()) for b in network.buffers()] if getattr(network, "stochastic", False) else []
+
+    @torch.no_grad()
+    def restore(self) -> None:
+        for buffer, held in self._buffers:
+            buffer.copy_(held)
 
 
 # ----------------------------------------------------------------- saliency
