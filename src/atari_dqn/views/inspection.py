@@ -2,7 +2,8 @@
 
 `atari-dqn inspect RUN` plays the evaluation episodes `eval` plays (the run's protocol and epsilon;
 for the same --seed, the actions `eval` chooses), recording at every agent step the Q of every
-action, the action taken, the reward and the screen, and writes into RUN/inspect (or --out):
+action, the action taken, the reward and the screen (`views.recording`), and writes into
+RUN/inspect (or --out), from this module:
 - `steps.csv`: one row per agent step of every episode (episode, step, action, reward, V, each Q);
 - `extremes.png` / `extremes.json`: the steps with the highest and the lowest max-Q, each with
   the full-colour screen, the four 84x84 frames the network saw and every action's Q by name
@@ -10,8 +11,9 @@ action, the action taken, the reward and the screen, and writes into RUN/inspect
 - `value-trace.png` / `value-trace.csv`: V(s) = max_a Q(s, a) at every step of the first
   episode, with the screens at its three highest peaks and three deepest dips and the rewards
   marked on the time axis (Nature Figure 3);
-- `tsne.png` / `tsne.csv`: a t-SNE map of the last hidden layer (512 units) over the visited
-  states, coloured by V, with screens of a few of them (Nature Figure 4);
+- `tsne.png` / `tsne.csv`: a t-SNE map of the last hidden layer (what the output layer reads: the
+  config's hidden_units, 512, 256 for `der`; a dueling head's two streams side by side, twice
+  that) over the visited states, coloured by V, with screens of a few of them (Nature Figure 4);
 - `saliency.png` / `saliency.json`: perturbation saliency (Greydanus et al. 2018) of the two
   extreme states: how much blurring each spot of the newest frame changes the Q values;
 - `episode.mp4`: the first episode at the game's speed (15 agent steps a second), each action's
@@ -27,215 +29,23 @@ import csv
 import io
 import json
 import os
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
-import torch
 
-from atari_dqn.envs.ale import PROTOCOLS, ScreenTwin, action_names, make_env
 from atari_dqn.envs.games import display_name
 from atari_dqn.errors import UserError
 from atari_dqn.files import atomic_write, write_text
-from atari_dqn.runs.evaluate import EpisodeStreams, choose_actions, episode_seed
 from atari_dqn.runs.policy import Policy
-from atari_dqn.runs.progress import sigint_deferred
+from atari_dqn.views.recording import Recording, RecordingInterrupted, record
+from atari_dqn.views.saliency import perturbation_saliency
+
+__all__ = ["RecordingInterrupted", "peaks_and_dips", "record", "tsne_map", "write_outputs", "write_partial"]
 
 FPS = 15  # 60 emulator frames a second, 4 frames an agent step
 
 
-@dataclass
-class Extreme:
-    """One recorded step kept whole: where it was, its Q values, the frames it was seen in."""
-
-    episode: int
-    step: int
-    q: np.ndarray
-    action: int
-    stack: np.ndarray  # (history, 84, 84) uint8, what the network saw
-    screen: np.ndarray  # (H, W, 3) uint8, what a person saw
-
-    @property
-    def value(self) -> float:
-        return float(self.q.max())
-
-
-@dataclass
-class Recording:
-    """Every agent step of the inspected episodes, and the few kept whole."""
-
-    game: str
-    action_names: list[str]
-    protocol: str
-    epsilon: float
-    episode: list[int] = field(default_factory=list)
-    step: list[int] = field(default_factory=list)
-    q: list[np.ndarray] = field(default_factory=list)
-    action: list[int] = field(default_factory=list)
-    reward: list[float] = field(default_factory=list)
-    scores: list[float] = field(default_factory=list)
-    highest: Extreme | None = None
-    lowest: Extreme | None = None
-    first_screens: list[np.ndarray] = field(default_factory=list)  # every screen of episode 0
-    features: list[np.ndarray] = field(default_factory=list)  # the last hidden layer (512) at each step
-
-    def values(self) -> np.ndarray:
-        return np.array([q.max() for q in self.q], dtype=np.float32)
-
-    def keep_finished(self) -> None:
-        """Drop the steps of the episode still being played (after an interrupt)."""
-        done = len(self.scores)
-        steps = sum(e < done for e in self.episode)
-        for name in ("episode", "step", "q", "action", "reward", "features"):
-            del getattr(self, name)[steps:]
-        if not done:
-            self.first_screens.clear()
-        for name in ("highest", "lowest"):
-            if getattr(self, name) is not None and getattr(self, name).episode >= done:
-                setattr(self, name, None)
-
-
-class RecordingInterrupted(KeyboardInterrupt):
-    """Ctrl-C during `record`: a KeyboardInterrupt that carries the episodes that had ended."""
-
-    def __init__(self, recording: Recording) -> None:
-        super().__init__()
-        self.recording = recording
-
-
-def _screen_of(stack: np.ndarray) -> np.ndarray:
-    """The toy game has no colour screen: its newest frame, grey, is what a person sees."""
-    return np.repeat(stack[-1][:, :, None], 3, axis=2)
-
-
-def record(policy: Policy, *, episodes: int, epsilon: float | None = None, seed: int = 0,
-           protocol: str | None = None, on_episode: Callable[[int, float, int], None] | None = None
-           ) -> Recording:
-    """Play `episodes` evaluation episodes one after another and record every step.
-
-    `on_episode(index, score, agent_steps)` is called as each episode ends (index 0-based). On
-    Ctrl-C, RecordingInterrupted carries the recording of the episodes that ended.
-
-    The actions are eval's: episode i has eval's env seed and its actions come from eval's
-    `choose_actions` with eval's `EpisodeStreams(seed, i)`, so for the same seed and epsilon inspect
-    and `eval --seed` choose the same actions, a noisy network (or IQN) with fresh noise (acting
-    fractions) at every step as eval draws them. What is recorded at each step (the Q values, the
-    last hidden layer, and later the saliency) is one value function for the whole recording: the
-    network as it held when the recording started (a loaded policy: its mean weights, IQN's evenly
-    spaced acting fractions), read by a forward pass of its own that draws nothing. So a noisy
-    network's greedy action is the argmax of that step's noisy Q, which may not be the recorded Q's."""
-    config = policy.config
-    network = policy.network
-    proto = PROTOCOLS[protocol or config.protocol]
-    epsilon = config.eval_epsilon if epsilon is None else epsilon
-    env = make_env(config, 1, evaluation=True, protocol=proto.name)
-    twin = None if config.game == "catch" else ScreenTwin(config, proto)
-    rec = Recording(config.game, action_names(config.game), proto.name, epsilon)
-    was_training = network.training
-    network.eval()  # as `evaluate` plays it
-    held = _HeldValues(network)
-    try:
-        for index in range(episodes):
-            seed_of_episode = episode_seed(seed, index)
-            streams = [EpisodeStreams(seed, index, policy.device)]  # eval's episode `index`, draw for draw
-            obs, _ = env.reset(np.array([seed_of_episode]))
-            screen = twin.reset(seed_of_episode) if twin else _screen_of(obs[0])
-            score, t = 0.0, 0
-            while True:
-                held.restore()
-                features, q = policy.features_and_q_values(obs)
-                q = q[0]
-                rec.features.append(features[0].astype(np.float16))
-                action = int(choose_actions(network, obs, epsilon, _ONE_ENV, streams, policy.device)[0])
-                value = float(q.max())  # the frames are copied only for a new extreme, not every step
-                if rec.highest is None or value > rec.highest.value:
-                    rec.highest = Extreme(index, t, q, action, obs[0].copy(), screen)
-                if rec.lowest is None or value < rec.lowest.value:
-                    rec.lowest = Extreme(index, t, q, action, obs[0].copy(), screen)
-                if index == 0:
-                    rec.first_screens.append(screen)
-                obs, reward, terminated, truncated, _ = env.step(np.array([action]))
-                screen = twin.step(action) if twin else _screen_of(obs[0])
-                rec.episode.append(index)
-                rec.step.append(t)
-                rec.q.append(q)
-                rec.action.append(action)
-                rec.reward.append(float(reward[0]))
-                score += float(reward[0])
-                t += 1
-                if terminated[0] or truncated[0]:
-                    break
-            with sigint_deferred():  # a Ctrl-C keeps exactly the episodes it reported
-                rec.scores.append(score)
-                if on_episode is not None:
-                    on_episode(index, score, t)
-    except KeyboardInterrupt:
-        rec.keep_finished()
-        raise RecordingInterrupted(rec) from None
-    finally:
-        held.restore()  # the saliency (and the caller) see the value function that was recorded
-        network.train(was_training)
-        env.close()
-        if twin:
-            twin.close()
-    return rec
-
-
-_ONE_ENV = np.array([0])  # record plays its episodes one after another in one env
-
-
-class _HeldValues:
-    """The buffers acting redraws (noisy layers' noise, IQN's acting fractions) as they were when
-    the recording started, put back before each recorded forward pass and at the end."""
-
-    def __init__(self, network: torch.nn.Module) -> None:
-        self._buffers = [(b, b.clone()) for b in network.buffers()] if getattr(network, "stochastic", False) else []
-
-    @torch.no_grad()
-    def restore(self) -> None:
-        for buffer, held in self._buffers:
-            buffer.copy_(held)
-
-
-# ----------------------------------------------------------------- saliency
-def perturbation_saliency(network: torch.nn.Module, stack: np.ndarray, device: torch.device, *,
-                          stride: int = 4, sigma: float = 5.0) -> np.ndarray:
-    """Greydanus et al. 2018: blur a Gaussian spot (sigma pixels) at each point of a grid over the
-    frames and measure 0.5 * ||Q(s) - Q(s')||^2. Returns (84 // stride, 84 // stride) scores."""
-    frames = torch.as_tensor(stack, dtype=torch.float32)
-    size = frames.shape[-1]
-    blurred = _gaussian_blur(frames, sigma=3.0)
-    centres = np.arange(stride // 2, size, stride)
-    ys, xs = np.meshgrid(np.arange(size), np.arange(size), indexing="ij")
-    masks = [np.exp(-((ys - cy) ** 2 + (xs - cx) ** 2) / (2 * sigma ** 2)) for cy in centres for cx in centres]
-    mask = torch.as_tensor(np.stack(masks), dtype=torch.float32)[:, None]  # (P, 1, H, W)
-    perturbed = frames[None] * (1 - mask) + blurred[None] * mask
-    with torch.no_grad():
-        base = network(torch.as_tensor(stack[None], device=device)).float()
-        out = []
-        for chunk in torch.split(perturbed.round().clamp(0, 255).to(torch.uint8), 64):
-            out.append(network(chunk.to(device)).float())
-        q = torch.cat(out)
-    scores = 0.5 * ((q - base) ** 2).sum(dim=1)
-    return scores.reshape(len(centres), len(centres)).cpu().numpy()
-
-
-def _gaussian_blur(frames: torch.Tensor, sigma: float) -> torch.Tensor:
-    radius = int(3 * sigma)
-    x = torch.arange(-radius, radius + 1, dtype=torch.float32)
-    kernel = torch.exp(-x ** 2 / (2 * sigma ** 2))
-    kernel = kernel / kernel.sum()
-    c = frames.shape[0]
-    f = frames[None]
-    f = torch.nn.functional.conv2d(torch.nn.functional.pad(f, (radius, radius, 0, 0), mode="replicate"),
-                                   kernel.view(1, 1, 1, -1).repeat(c, 1, 1, 1), groups=c)
-    f = torch.nn.functional.conv2d(torch.nn.functional.pad(f, (0, 0, radius, radius), mode="replicate"),
-                                   kernel.view(1, 1, -1, 1).repeat(c, 1, 1, 1), groups=c)
-    return f[0]
-
-
-# ----------------------------------------------------------------- outputs
 def peaks_and_dips(values: np.ndarray, count: int = 3) -> tuple[list[int], list[int]]:
     """The steps of the `count` highest and lowest values, at least len/20 steps apart."""
     gap = max(1, len(values) // 20)
@@ -282,14 +92,21 @@ def write_partial(rec: Recording, policy: Policy, out: Path, episodes: int) -> l
     return [steps, path]
 
 
-def _steps_csv(rec: Recording, path: Path) -> Path:
+def _write_csv(path: Path, header: list[str], rows: Iterable[list]) -> Path:
+    """`header` and `rows` as CSV ("\\n" line ends) into `path`, written whole (write_text)."""
     buffer = io.StringIO()
     writer = csv.writer(buffer, lineterminator="\n")
-    writer.writerow(["episode", "step", "action", "action_name", "reward", "v", *[f"q_{n}" for n in rec.action_names]])
-    for e, t, a, r, q in zip(rec.episode, rec.step, rec.action, rec.reward, rec.q):
-        writer.writerow([e, t, a, rec.action_names[a], r, f"{q.max():.6g}", *[f"{v:.6g}" for v in q]])
+    writer.writerow(header)
+    writer.writerows(rows)
     write_text(path, buffer.getvalue())
     return path
+
+
+def _steps_csv(rec: Recording, path: Path) -> Path:
+    return _write_csv(path, ["episode", "step", "action", "action_name", "reward", "v",
+                             *[f"q_{n}" for n in rec.action_names]],
+                      ([e, t, a, rec.action_names[a], r, f"{q.max():.6g}", *[f"{v:.6g}" for v in q]]
+                       for e, t, a, r, q in zip(rec.episode, rec.step, rec.action, rec.reward, rec.q)))
 
 
 def _figure(width: float, height: float):
@@ -371,13 +188,9 @@ def _value_trace(rec: Recording, out: Path) -> list[Path]:
     fig.suptitle(f"{display_name(rec.game)}: the value of each state over one episode (score "
                  f"{rec.scores[0]:g}, {rec.protocol} protocol, ε = {rec.epsilon:g}; Nature Fig. 3)", fontsize=9)
     figure = _save(fig, out / "value-trace.png")
-    buffer = io.StringIO()
-    writer = csv.writer(buffer, lineterminator="\n")
-    writer.writerow(["step", "v", "reward", "marked"])
-    for step, (v, r) in enumerate(zip(values, rewards)):
-        writer.writerow([step, f"{v:.6g}", r, "peak" if step in peaks else "dip" if step in dips else ""])
-    data = out / "value-trace.csv"
-    write_text(data, buffer.getvalue())
+    data = _write_csv(out / "value-trace.csv", ["step", "v", "reward", "marked"],
+                      ([step, f"{v:.6g}", r, "peak" if step in peaks else "dip" if step in dips else ""]
+                       for step, (v, r) in enumerate(zip(values, rewards))))
     return [figure, data]
 
 
@@ -427,17 +240,12 @@ def _tsne(rec: Recording, out: Path) -> list[Path]:
         ax.scatter(xy[i, 0], xy[i, 1], s=60, facecolors="none", edgecolors="red")
         ax.annotate(str(slot + 1), xy[i], fontsize=8, color="red")
         thumb.set_xlabel(f"({slot + 1})", fontsize=7, color="red")
-    fig.suptitle(f"{display_name(rec.game)}: t-SNE map of the last hidden layer (512 units) over "
+    fig.suptitle(f"{display_name(rec.game)}: t-SNE map of the last hidden layer ({len(rec.features[0])} units) over "
                  f"{len(chosen):,} visited states, coloured by V (Nature Fig. 4)", fontsize=9)
     figure = _save(fig, out / "tsne.png")
-    buffer = io.StringIO()
-    writer = csv.writer(buffer, lineterminator="\n")
-    writer.writerow(["episode", "step", "x", "y", "v", "thumbnail"])
-    for n, i in enumerate(range(len(chosen))):
-        writer.writerow([episodes[i], steps[i], f"{xy[i, 0]:.4f}", f"{xy[i, 1]:.4f}", f"{values[i]:.6g}",
-                         picks.index(i) + 1 if i in picks[:8] else ""])
-    data = out / "tsne.csv"
-    write_text(data, buffer.getvalue())
+    data = _write_csv(out / "tsne.csv", ["episode", "step", "x", "y", "v", "thumbnail"],
+                      ([episodes[i], steps[i], f"{xy[i, 0]:.4f}", f"{xy[i, 1]:.4f}", f"{values[i]:.6g}",
+                        picks.index(i) + 1 if i in picks[:8] else ""] for i in range(len(chosen))))
     return [figure, data]
 
 
