@@ -20,7 +20,7 @@ def test_protocols_are_the_published_ones():
     assert (nature.repeat_action_probability, nature.life_loss_terminal, nature.eval_max_episode_frames) == (
         0.0, True, 18_000)
     assert (sticky.repeat_action_probability, sticky.life_loss_terminal) == (0.25, False)
-    atari100k = PROTOCOLS["atari100k"]  # ../shared/reference/atari100k.md, section 1
+    atari100k = PROTOCOLS["atari100k"]  # Dopamine's labs/atari_100k (DER.gin): no sticky actions, 27,000 steps
     assert (atari100k.repeat_action_probability, atari100k.life_loss_terminal, atari100k.eval_max_episode_frames) \
         == (0.0, True, 108_000)
 

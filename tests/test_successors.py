@@ -301,7 +301,8 @@ def test_the_loop_wires_n_step_and_writes_each_minibatch_s_new_priorities(tmp_pa
 
 
 def test_der_follows_the_data_efficient_rainbow_paper_on_the_atari100k_protocol():
-    """../shared/reference/atari100k.md, section 2, left column (the paper via Kaixhin/Rainbow)."""
+    """van Hasselt, Hessel & Aslanides 2019 (arXiv 1906.05243), as Kaixhin/Rainbow's README runs the paper's
+    settings (docs/deviations.md, the `der` row)."""
     der = make_config("der")
     assert der.total_frames // der.action_repeat_frames == 100_000 and der.protocol == "atari100k"
     assert (der.n_step, der.update_period_steps, der.period_updates, der.replay_start_steps) == (20, 1, 1, 1_600)

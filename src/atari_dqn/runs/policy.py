@@ -43,7 +43,8 @@ class Policy:
 
     @torch.no_grad()
     def features_and_q_values(self, observations: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The last hidden layer (K, 512) and Q(s, a) (K, num_actions) of a batch of observations
+        """The last hidden layer (K, H: the config's hidden_units, 512, or 256 for der; a dueling head's
+        two streams side by side, twice that) and Q(s, a) (K, num_actions) of a batch of observations
         (taken as `q_values` takes them)."""
         observations = checks.observations(observations, self.config.history_frames)
         features, q = self.network.features_and_q(torch.as_tensor(observations, device=self.device))
