@@ -40,6 +40,7 @@ from atari_dqn.learning.optimizers import IMPLEMENTATION_KEYS, check_state, make
 from atari_dqn.learning.replay import Batch
 from atari_dqn.learning.staging import MinibatchStage
 from atari_dqn.learning.values import ValueHead
+from atari_dqn.streams import EXPLORATION_STREAM, TRAINING_NOISE_OFFSET
 
 # Eager updates on the staged tensors before the update is captured as a CUDA graph (they warm up
 # the kernels and the allocator, as torch's graph capture asks).
@@ -103,8 +104,8 @@ class Agent:
         self.optimizer = make_optimizer(self.online.parameters(), config)
         self._optimizer_settings = [{k: v for k, v in group.items() if k != "params"}
                                     for group in self.optimizer.param_groups]
-        self.rng = np.random.default_rng([config.seed, 1])  # exploration
-        self.generator = torch.Generator(device=device).manual_seed(config.seed + 7_919)  # noise
+        self.rng = np.random.default_rng([config.seed, EXPLORATION_STREAM])
+        self.generator = torch.Generator(device=device).manual_seed(config.seed + TRAINING_NOISE_OFFSET)
         self.staged = device.type == "cuda" if staged is None else staged
         self.capture = self.staged and captures_update(config, self.online, device)
         self._stage: MinibatchStage | None = None

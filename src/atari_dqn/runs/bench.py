@@ -25,9 +25,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from atari_dqn.learning.agent import Agent
 from atari_dqn.config import Config, make_config
 from atari_dqn.envs.ale import make_env
+from atari_dqn.learning.agent import Agent
 from atari_dqn.learning.replay import ReplayMemory
 from atari_dqn.learning.samplers import PrioritizedSampler
 

@@ -25,8 +25,8 @@ from safetensors.torch import save as save_safetensors
 
 from atari_dqn.config import Config, config_from_dict
 from atari_dqn.errors import UserError
-from atari_dqn.runs.rundir import CHECKPOINTS_DIR
 from atari_dqn.files import atomic_write, current_umask, fsync_dir, fsync_file
+from atari_dqn.runs.rundir import CHECKPOINTS_DIR
 
 MODEL_FORMAT = "atari-dqn-model-1"
 CHECKPOINT_FORMAT = "atari-dqn-checkpoint-1"

@@ -32,13 +32,12 @@ from atari_dqn.config import Config
 from atari_dqn.envs.ale import PROTOCOLS, episode_seeds, make_env
 from atari_dqn.errors import UserError
 from atari_dqn.learning.networks import QNetwork
+from atari_dqn.streams import EVAL_EPSILON_STREAM, EVAL_NOISE_STREAM
 
 if TYPE_CHECKING:
     from atari_dqn.runs.policy import Policy
 
 MAX_EVAL_ENVS = 8
-EPSILON_STREAM = 2  # the ε draws and random actions of an evaluation episode: default_rng([seed, 2, i])
-NOISE_STREAM = 4  # a noisy network's noise and IQN's acting fractions in that episode
 
 
 @dataclass
@@ -71,8 +70,8 @@ class EpisodeStreams:
     """The random numbers of one evaluation episode, drawn from (seed, episode index) alone."""
 
     def __init__(self, seed: int, index: int, device: torch.device = torch.device("cpu")) -> None:
-        self.rng = np.random.default_rng([seed, EPSILON_STREAM, index])
-        self._noise_key = [seed, NOISE_STREAM, index]
+        self.rng = np.random.default_rng([seed, EVAL_EPSILON_STREAM, index])
+        self._noise_key = [seed, EVAL_NOISE_STREAM, index]
         self._device = device
         self._generator: torch.Generator | None = None
 

@@ -4,9 +4,9 @@ loop (`capture`, `restore`), and the check every checkpoint state passes before 
 
 from __future__ import annotations
 
+import random
 from dataclasses import dataclass
 from pathlib import Path
-import random
 from typing import TYPE_CHECKING, Any, NoReturn
 
 import numpy as np

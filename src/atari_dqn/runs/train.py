@@ -8,36 +8,29 @@ updates are due so that there are `period_updates` updates (1 for Nature DQN) pe
 
 from __future__ import annotations
 
-import copy
 import json
-import random
-import shutil
-import signal
-import sys
 import time
 from collections import deque
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Any
 
 import numpy as np
 import torch
 
-from atari_dqn.runs import checkpoint, rundir
-from atari_dqn.learning.agent import Agent
-from atari_dqn.config import Config, config_from_dict, save_config
-from atari_dqn.envs.ale import PROTOCOLS, VectorEnv, episode_seeds, make_env, restore_episodes
+from atari_dqn.config import Config, save_config
+from atari_dqn.envs.ale import PROTOCOLS, VectorEnv, episode_seeds, make_env
 from atari_dqn.errors import UserError
-from atari_dqn.runs.evaluate import evaluate
-from atari_dqn.envs.games import normalize_game
 from atari_dqn.files import write_text
+from atari_dqn.learning.agent import Agent
+from atari_dqn.learning.replay import check_memory, make_replay
+from atari_dqn.learning.schedules import priority_beta, training_epsilon
+from atari_dqn.runs import checkpoint, rundir
+from atari_dqn.runs.evaluate import evaluate
 from atari_dqn.runs.metrics import MetricsWriter
 from atari_dqn.runs.progress import Progress, learning_seconds_per_frame
-from atari_dqn.learning.replay import Batch, check_memory, make_replay
 from atari_dqn.runs.state import Counters, capture, episode_steps_cap, restore, resume_config
 from atari_dqn.runs.stopping import StopFlag, TrainResult
-from atari_dqn.learning.schedules import priority_beta, training_epsilon
-
+from atari_dqn.streams import periodic_eval_seed
 
 
 class Trainer:
@@ -283,7 +276,7 @@ class Trainer:
     def periodic_eval(self) -> None:
         c, n = self.config, self.counters
         result = evaluate(self.agent.online, c, episodes=c.periodic_eval_episodes, epsilon=c.eval_epsilon,
-                          seed=c.seed + 1_000_003 * (1 + n.steps), device=self.device)
+                          seed=periodic_eval_seed(c.seed, n.steps), device=self.device)
         self.metrics.evaluation({"frames": self.frames, "steps": n.steps, "updates": n.updates,
                                  "episodes": len(result.scores), "epsilon": result.epsilon,
                                  "mean": result.mean, "std": result.std,

@@ -37,12 +37,13 @@ from pathlib import Path
 from typing import Any
 
 from atari_dqn.errors import UserError
-from atari_dqn.runs.rundir import SWEEP_ATTEMPTS_FILE as ATTEMPTS_FILE
 from atari_dqn.runs.rundir import SWEEP_DONE_FILE as DONE_FILE
+
 # the sweep's names, re-exported: the command line and the tests use them from here
-from atari_dqn.sweep.plan import (ATARI5, SPEC_FILE, RunSpec, load_spec, parse_seeds, plan, run_name, save_spec,
-                                  suite_games)
-from atari_dqn.sweep.task import Transport, _last_logged_frames, _one_line, run_one
+from atari_dqn.sweep.plan import (
+    RunSpec,
+)
+from atari_dqn.sweep.task import Transport, _one_line, run_one
 
 TASK_RETRIES = 3  # times Ray reruns a run whose worker process or node was lost
 
