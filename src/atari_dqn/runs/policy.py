@@ -181,15 +181,10 @@ def _of_the_run(run_dir: Path, loaded: tuple) -> tuple:
 
 def _from_checkpoint(state: dict, directory: Path) -> tuple[dict, Config, int, Path, int, int]:
     from atari_dqn.runs.checkpoint import STATE_FILE
-    from atari_dqn.runs.state import check_state
+    from atari_dqn.runs.state import check_state, state_config
 
     source = directory / STATE_FILE
-    try:
-        config = _config.config_from_dict(state["config"], older_versions=True)
-    except (KeyError, TypeError, ValueError) as e:
-        raise UserError(f"{source} does not hold a usable atari-dqn training config ({e})") from None
-    except UserError as e:
-        raise UserError(f"{source}: {e}") from None
+    config = state_config(state, source, older_versions=True)
     check_state(state, config, source, weights_only=True)
     return (state["agent"]["online"], config, state["num_actions"], directory,
             state["counters"]["steps"] * config.action_repeat_frames, state["counters"]["updates"])

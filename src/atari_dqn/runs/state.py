@@ -210,18 +210,24 @@ def restore(self: Trainer, state: dict[str, Any], replay_file: Path | None, sour
 
 
 
-def resume_config(state: dict[str, Any], source: Path, run_dir: Path, total_frames: int | None) -> Config:
-    """The config a checkpoint state resumes under (`total_frames`, where given, the run's new total),
-    after `check_state`; refused in one line naming `source` (or `run_dir`)."""
+def state_config(state: dict[str, Any], source: Path, *, older_versions: bool = False) -> Config:
+    """The training config a checkpoint state holds, or one line naming `source` that says why not."""
     from atari_dqn.config import config_from_dict
-    from atari_dqn.envs.games import normalize_game
 
     try:
-        config = config_from_dict(state["config"])
+        return config_from_dict(state["config"], older_versions=older_versions)
     except (KeyError, TypeError, ValueError) as e:
         raise UserError(f"{source} does not hold a usable atari-dqn training config ({e})") from None
     except UserError as e:
         raise UserError(f"{source}: {e}") from None
+
+
+def resume_config(state: dict[str, Any], source: Path, run_dir: Path, total_frames: int | None) -> Config:
+    """The config a checkpoint state resumes under (`total_frames`, where given, the run's new total),
+    after `check_state`; refused in one line naming `source` (or `run_dir`)."""
+    from atari_dqn.envs.games import normalize_game
+
+    config = state_config(state, source)
     try:
         known = normalize_game(config.game) == config.game
     except UserError as e:
