@@ -292,9 +292,10 @@ def cmd_export(args: argparse.Namespace) -> int:
     if args.out.is_symlink() or (args.out.exists() and not (args.out.is_file() and is_model_file(args.out))):
         raise UserError(f"export: {args.out} exists and is not an atari-dqn model file; nothing was written "
                         f"(choose another file name, or remove it first)")
-    tensors, config, num_actions, _, frames, updates, _ = load_weights(args.run)
+    weights = load_weights(args.run)
+    config, num_actions = weights.config, weights.num_actions
     try:
-        save_weights(args.out, tensors, config, num_actions, frames=frames, updates=updates)
+        save_weights(args.out, weights.tensors, config, num_actions, frames=weights.frames, updates=weights.updates)
     except OSError as e:
         raise UserError(f"cannot write {args.out}: {e.strerror or e}") from None
     print(f"wrote {args.out} ({num_actions} actions, {config.game}); evaluate it with: atari-dqn eval {args.out}")

@@ -3,7 +3,7 @@ run directory (`load_policy`), the weights checked against the run they claim to
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -75,7 +75,8 @@ def load_policy(path: str | Path, device: str | torch.device = "auto", *, game: 
     path = checks.path(path, "path")
     wanted = None if game is None else normalize_game(checks.text(game, "game"))
     device = checks.device(device)
-    tensors, config, num_actions, source, frames, updates, note = load_weights(path)
+    weights = load_weights(path)
+    tensors, config, num_actions, source = weights.tensors, weights.config, weights.num_actions, weights.source
     try:  # a model of a game this ale-py does not ship: one line, not a crash
         config = config.replace(game=normalize_game(config.game))
     except UserError as e:
@@ -90,7 +91,7 @@ def load_policy(path: str | Path, device: str | torch.device = "auto", *, game: 
         raise UserError(f"{source}: the weights do not fit the {describe_network(config)} its config describes, "
                         f"with {num_actions} actions") from None
     network.eval()
-    return Policy(network, config, num_actions, source, frames, updates, device, note)
+    return Policy(network, config, num_actions, source, weights.frames, weights.updates, device, weights.note)
 
 
 def describe_network(config: Config) -> str:
@@ -101,9 +102,25 @@ def describe_network(config: Config) -> str:
     return f"{' '.join(kinds) or 'Nature'} Q-network"
 
 
-def load_weights(path: Path) -> tuple[dict, Config, int, Path, int | None, int | None, str | None]:
-    """(tensors, config, num_actions, source, frames, updates, note) of a model file, a checkpoint
-    folder or a run directory; a run directory's weights are checked against its config.json."""
+@dataclass(frozen=True)
+class Weights:
+    """A network's weights as a file holds them, with what they are and how long they trained."""
+
+    tensors: dict[str, torch.Tensor]
+    config: Config
+    num_actions: int
+    source: Path  # the model file or checkpoint folder they were read from
+    frames: int | None  # None where the file does not record it
+    updates: int | None
+    note: str | None = None  # why these weights were chosen, when a run directory offered two
+
+    def noted(self, note: str | None) -> Weights:
+        return replace(self, note=note)
+
+
+def load_weights(path: Path) -> Weights:
+    """The weights of a model file, a checkpoint folder or a run directory; a run directory's are
+    checked against its config.json."""
     from atari_dqn.runs.checkpoint import (
         STATE_FILE,
         complete_checkpoints,
@@ -116,14 +133,14 @@ def load_weights(path: Path) -> tuple[dict, Config, int, Path, int | None, int |
 
     if path.is_dir() and (path / STATE_FILE).is_file():
         verify_checkpoint_dir(path)
-        return (*_from_checkpoint(load_checkpoint(path / STATE_FILE), path), None)
+        return _from_checkpoint(load_checkpoint(path / STATE_FILE), path)
     if path.is_dir():
         model, checkpoints = path / MODEL_FILE, complete_checkpoints(path)
         newest = int(checkpoints[-1].name) if checkpoints else None
         if model.exists():
             frames, updates = model_training(model)
             if newest is None or frames is None or frames >= newest:
-                return _of_the_run(path, (*load_model(model), model, frames, updates, None))
+                return _of_the_run(path, Weights(*load_model(model), model, frames, updates))
             note = (f"the newest checkpoint ({newest:,} frames) is newer than {MODEL_FILE} ({frames:,} frames): "
                     f"the run went on after the model was written, so the checkpoint is evaluated")
         elif checkpoints:
@@ -133,14 +150,14 @@ def load_weights(path: Path) -> tuple[dict, Config, int, Path, int | None, int |
         import sys
 
         state, _, directory = load_run_checkpoint(path, warn=lambda m: print(m, file=sys.stderr))
-        return _of_the_run(path, (*_from_checkpoint(state, directory), note))
+        return _of_the_run(path, _from_checkpoint(state, directory).noted(note))
     if path.exists():
-        return (*load_model(path), path, *model_training(path), None)
+        return Weights(*load_model(path), path, *model_training(path))
     raise UserError(f"no run directory or model file at {path}")
 
 
-def _of_the_run(run_dir: Path, loaded: tuple) -> tuple:
-    """`loaded` (what load_weights returns) if its weights are of the run in `run_dir`: the game,
+def _of_the_run(run_dir: Path, loaded: Weights) -> Weights:
+    """`loaded` if its weights are of the run in `run_dir`: the game,
     agent and (where config.json records it) action count of the run's config.json. A directory
     without config.json has nothing to check them against; one with a config.json that cannot be
     read is refused, since what is evaluated here is reported as that run's."""
@@ -148,7 +165,7 @@ def _of_the_run(run_dir: Path, loaded: tuple) -> tuple:
 
     from atari_dqn.envs.games import display_name, normalize_game
 
-    _, weights, num_actions, source = loaded[:4]
+    weights, num_actions, source = loaded.config, loaded.num_actions, loaded.source
     file = run_dir / CONFIG_FILE
     if not file.exists():
         return loaded
@@ -179,12 +196,12 @@ def _of_the_run(run_dir: Path, loaded: tuple) -> tuple:
     return loaded
 
 
-def _from_checkpoint(state: dict, directory: Path) -> tuple[dict, Config, int, Path, int, int]:
+def _from_checkpoint(state: dict, directory: Path) -> Weights:
     from atari_dqn.runs.checkpoint import STATE_FILE
     from atari_dqn.runs.state import check_state, state_config
 
     source = directory / STATE_FILE
     config = state_config(state, source, older_versions=True)
     check_state(state, config, source, weights_only=True)
-    return (state["agent"]["online"], config, state["num_actions"], directory,
-            state["counters"]["steps"] * config.action_repeat_frames, state["counters"]["updates"])
+    return Weights(state["agent"]["online"], config, state["num_actions"], directory,
+                   state["counters"]["steps"] * config.action_repeat_frames, state["counters"]["updates"])
