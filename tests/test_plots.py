@@ -14,7 +14,7 @@ from test_resume import small_config
 from atari_dqn.cli import main
 from atari_dqn.config import make_config, save_config
 from atari_dqn.runs.train import Trainer
-from atari_dqn.views.plots import GRID_POINTS, moving_average, t975
+from atari_dqn.views.statistics import GRID_POINTS, moving_average, t975
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 

@@ -13,7 +13,7 @@ from test_resume import small_config
 
 from atari_dqn.cli import main
 from atari_dqn.runs.train import Trainer
-from atari_dqn.views.report import iqm, median_of_game_means, stratified_bootstrap_ci
+from atari_dqn.views.statistics import iqm, median_of_game_means, stratified_bootstrap_ci
 
 
 @pytest.fixture(scope="module")

@@ -22,7 +22,6 @@ import csv
 import gzip
 import json
 import math
-from dataclasses import dataclass
 from functools import cache
 from importlib import resources
 from pathlib import Path
@@ -35,66 +34,13 @@ from atari_dqn.envs.games import display_name
 from atari_dqn.envs.scores import reference_scores
 from atari_dqn.files import write_text
 from atari_dqn.runs.rundata import RunData
+from atari_dqn.views.statistics import MOVING_AVERAGE_EPISODES, moving_average, seed_band
 
-MOVING_AVERAGE_EPISODES = 100
-GRID_POINTS = 200
-# Student's t, two-sided 95%, for 1..30 degrees of freedom; 1.96 beyond.
-_T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145,
-         2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048,
-         2.045, 2.042)
 # Which of Dopamine's agents a preset's agent is, for the orientation curve.
 DOPAMINE_AGENT = {"nature": "DQN", "report": "DQN", "c51": "C51", "qrdqn": "QR-DQN", "iqn": "IQN",
                   "rainbow": "Rainbow", "dopamine-rainbow": "Rainbow"}
 DOPAMINE_LABEL = "Dopamine {agent} (sticky actions 0.25, training returns, {seeds} seeds)"
 COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink", "tab:olive")
-
-
-def t975(dof: int) -> float:
-    """The 97.5% quantile of Student's t with `dof` degrees of freedom (a 95% two-sided interval)."""
-    return _T975[dof - 1] if dof <= len(_T975) else 1.96
-
-
-def moving_average(values: np.ndarray, window: int = MOVING_AVERAGE_EPISODES) -> np.ndarray:
-    """The mean of the last `window` values at each point (of all of them, fewer at the start)."""
-    if len(values) == 0:
-        return np.array([], dtype=float)
-    sums = np.cumsum(np.insert(values.astype(float), 0, 0.0))
-    ends = np.arange(1, len(values) + 1)
-    starts = np.maximum(0, ends - window)
-    return (sums[ends] - sums[starts]) / (ends - starts)
-
-
-@dataclass
-class Band:
-    """Several seeds' curves on one grid of frames: their mean and a 95% confidence interval."""
-
-    frames: np.ndarray
-    mean: np.ndarray
-    low: np.ndarray
-    high: np.ndarray
-    seeds: int
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"frames": self.frames.tolist(), "mean": self.mean.tolist(), "low": self.low.tolist(),
-                "high": self.high.tolist(), "seeds": self.seeds}
-
-
-def seed_band(curves: list[tuple[np.ndarray, np.ndarray]]) -> Band | None:
-    """The mean and 95% interval of several (frames, values) curves, interpolated linearly onto
-    `GRID_POINTS` frames spanning what every curve covers; None for fewer than two curves or no
-    common span."""
-    curves = [(x[np.isfinite(y)], y[np.isfinite(y)]) for x, y in curves]
-    curves = [(x, y) for x, y in curves if len(x)]
-    if len(curves) < 2:
-        return None
-    start, end = max(x[0] for x, _ in curves), min(x[-1] for x, _ in curves)
-    if end <= start:
-        return None
-    grid = np.linspace(start, end, GRID_POINTS)
-    values = np.stack([np.interp(grid, x, y) for x, y in curves])
-    mean = values.mean(axis=0)
-    half = t975(len(curves) - 1) * values.std(axis=0, ddof=1) / math.sqrt(len(curves))
-    return Band(grid, mean, mean - half, mean + half, len(curves))
 
 
 @cache

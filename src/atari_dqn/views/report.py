@@ -28,38 +28,11 @@ from atari_dqn.envs.scores import human_normalized, reference_scores
 from atari_dqn.files import write_text
 from atari_dqn.runs.rundata import RunData
 from atari_dqn.views.plots import plot_runs
+from atari_dqn.views.statistics import BOOTSTRAP_REPS, iqm, median_of_game_means, stratified_bootstrap_ci
 
 INSPECT_FILES = ("extremes.png", "value-trace.png", "tsne.png", "saliency.png", "episode.mp4")
-BOOTSTRAP_REPS = 2000
 
 
-# ----------------------------------------------------------------- aggregates (Agarwal et al. 2021)
-def iqm(scores_by_game: list[np.ndarray]) -> float:
-    """Interquartile mean: the mean of the middle 50% of all runs' scores, every game pooled (the
-    25% trimmed mean, as scipy.stats.trim_mean(scores, 0.25) and rliable compute it)."""
-    flat = np.sort(np.concatenate([np.asarray(g, dtype=float).ravel() for g in scores_by_game]))
-    cut = int(0.25 * len(flat))
-    return float(flat[cut:len(flat) - cut].mean())
-
-
-def stratified_bootstrap_ci(scores_by_game: list[np.ndarray], statistic, *, reps: int = BOOTSTRAP_REPS,
-                            seed: int = 0) -> tuple[float, float]:
-    """A 95% percentile interval of `statistic` over all runs, resampling runs with replacement
-    within each game (each game keeps its number of runs)."""
-    rng = np.random.default_rng(seed)
-    values = []
-    for _ in range(reps):
-        values.append(statistic([g[rng.integers(0, len(g), len(g))] for g in scores_by_game]))
-    low, high = np.percentile(values, [2.5, 97.5])
-    return float(low), float(high)
-
-
-def median_of_game_means(scores_by_game: list[np.ndarray]) -> float:
-    """The median over games of each game's mean over its runs (rliable's aggregate median)."""
-    return float(np.median([np.mean(g) for g in scores_by_game]))
-
-
-# ----------------------------------------------------------------- one run
 @dataclass
 class RunSummary:
     run: RunData
