@@ -17,6 +17,7 @@ import torch
 from test_resume import small_config
 
 from atari_dqn.errors import UserError
+from atari_dqn.runs import checkpoint
 from atari_dqn.runs.checkpoint import complete_checkpoints, load_run_checkpoint
 from atari_dqn.runs.train import Trainer
 
@@ -113,7 +114,7 @@ def test_a_replay_memory_that_does_not_fit_after_its_state(disk, monkeypatch):
     trainer = _trainer(disk.root / "run")
     good = trainer.save_checkpoint()
     trainer.run(until_steps=600)
-    monkeypatch.setattr(trainer, "_room_for_replay", lambda: True)  # as on a disk that seemed big enough
+    monkeypatch.setattr(checkpoint, "replay_fits", lambda *a: (True, ""))  # as on a disk that seemed big enough
     failed = []
     save = trainer.replay.save
 

@@ -208,6 +208,13 @@ class Agent:
         """The value head (values.py) both networks share."""
         return self.online.value
 
+    @torch.no_grad()
+    def mean_max_q(self, states: np.ndarray) -> float:
+        """Nature Fig. 2: the average over `states` (held-out uint8 stacks) of max_a Q(s, a), online."""
+        values = [self.online(torch.as_tensor(chunk, device=self.device)).max(dim=1).values
+                  for chunk in np.array_split(states, max(1, len(states) // 256))]
+        return torch.cat(values).mean().item()
+
     def sync_target(self) -> None:
         """Copy the online weights into the target network."""
         self.target.load_state_dict(self.online.state_dict())

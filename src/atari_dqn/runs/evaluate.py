@@ -32,7 +32,7 @@ from atari_dqn.config import Config
 from atari_dqn.envs.ale import PROTOCOLS, episode_seeds, make_env
 from atari_dqn.errors import UserError
 from atari_dqn.learning.networks import QNetwork
-from atari_dqn.streams import EVAL_EPSILON_STREAM, EVAL_NOISE_STREAM
+from atari_dqn.streams import EVAL_EPSILON_STREAM, EVAL_NOISE_STREAM, periodic_eval_seed
 
 if TYPE_CHECKING:
     from atari_dqn.runs.policy import Policy
@@ -180,6 +180,14 @@ def evaluate(network: QNetwork, config: Config, *, episodes: int, epsilon: float
         network.train(was_training)
     return EvalResult(game=config.game, protocol=proto.to_dict(), epsilon=epsilon, seed=seed,
                       scores=scores, lengths_frames=lengths)
+
+
+def periodic_evaluation(network: QNetwork, config: Config, steps: int, device: torch.device) -> dict[str, Any]:
+    """The periodic evaluation at `steps` agent steps (a fresh seed each time): the row of evals.csv."""
+    result = evaluate(network, config, episodes=config.periodic_eval_episodes, epsilon=config.eval_epsilon,
+                      seed=periodic_eval_seed(config.seed, steps), device=device)
+    return {"episodes": len(result.scores), "epsilon": result.epsilon, "mean": result.mean, "std": result.std,
+            "min": min(result.scores), "max": max(result.scores)}
 
 
 class EvalInterrupted(Exception):

@@ -22,6 +22,7 @@ from pathlib import Path
 
 from atari_dqn import config as _config
 from atari_dqn.errors import UserError
+from atari_dqn.files import write_text
 
 CONFIG_FILE = "config.json"
 SUMMARY_FILE = "summary.json"
@@ -37,6 +38,19 @@ PARTIAL_PREFIX = "partial-"
 # What a directory may hold and still be a new one: the lock's pid file, and the sweep's record of
 # its attempts (written before the run starts, kept by --force).
 NOT_A_RUN_YET = (LOCK_FILE, SWEEP_ATTEMPTS_FILE)
+
+
+def refuse_links(run_dir: Path) -> None:
+    """The folders a run writes into are never symbolic links: atari-dqn does not write through links."""
+    for name in (CHECKPOINTS_DIR, TENSORBOARD_DIR):
+        if (run_dir / name).is_symlink():
+            raise UserError(f"{run_dir / name} is a symbolic link; atari-dqn does not write through "
+                            f"links (remove it, or start the run again with --force)")
+
+
+def write_summary(run_dir: Path, summary: dict) -> None:
+    """RUN/summary.json: how far the run trained, written (atomically) with each model file."""
+    write_text(run_dir / SUMMARY_FILE, json.dumps(summary, indent=2) + "\n")
 
 
 def log_path(run_dir: Path, name: str) -> Path:

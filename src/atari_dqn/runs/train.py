@@ -8,7 +8,6 @@ updates are due so that there are `period_updates` updates (1 for Nature DQN) pe
 
 from __future__ import annotations
 
-import json
 import time
 from collections import deque
 from pathlib import Path
@@ -20,17 +19,15 @@ import torch
 from atari_dqn.config import Config, save_config
 from atari_dqn.envs.ale import PROTOCOLS, VectorEnv, episode_seeds, make_env
 from atari_dqn.errors import UserError
-from atari_dqn.files import write_text
 from atari_dqn.learning.agent import Agent
 from atari_dqn.learning.replay import check_memory, make_replay
 from atari_dqn.learning.schedules import priority_beta, training_epsilon
 from atari_dqn.runs import checkpoint, rundir
-from atari_dqn.runs.evaluate import evaluate
+from atari_dqn.runs.evaluate import periodic_evaluation
 from atari_dqn.runs.metrics import MetricsWriter
 from atari_dqn.runs.progress import Progress, learning_seconds_per_frame
 from atari_dqn.runs.state import Counters, capture, episode_steps_cap, restore, resume_config
 from atari_dqn.runs.stopping import StopFlag, TrainResult
-from atari_dqn.streams import periodic_eval_seed
 
 
 class Trainer:
@@ -42,10 +39,7 @@ class Trainer:
                  state_file: Path | None = None) -> None:
         self.config = config
         self.run_dir = Path(run_dir)
-        for name in (rundir.CHECKPOINTS_DIR, rundir.TENSORBOARD_DIR):  # written into, so never through a link
-            if (self.run_dir / name).is_symlink():
-                raise UserError(f"{self.run_dir / name} is a symbolic link; atari-dqn does not write through "
-                                f"links (remove it, or start the run again with --force)")
+        rundir.refuse_links(self.run_dir)
         self.device = device
         # on a GPU the CPU is free while the update runs, so the envs step then; on the CPU the
         # learner already uses every core (measured: no gain on 2 cores), so they take turns
@@ -181,7 +175,7 @@ class Trainer:
                         "frames": self.frames, "steps": n.steps, "updates": n.updates,
                         "loss": (self.loss_sum / c.batch_size / count).item() if count else "",
                         "mean_q": (self.q_sum / count).item() if count else "",
-                        "heldout_max_q": self.heldout_max_q(),
+                        "heldout_max_q": "" if self.heldout is None else self.agent.mean_max_q(self.heldout),
                         "epsilon": self.epsilon(),
                         "frames_per_s": (self.frames - last_log_frames) / max(now - last_log_time, 1e-9),
                     })
@@ -264,23 +258,10 @@ class Trainer:
     def _next_multiple(self, period: int) -> int:
         return 0 if period == 0 else (self.frames // period + 1) * period
 
-    def heldout_max_q(self) -> float | str:
-        """Nature Fig. 2: the average over held-out states of max_a Q(s, a)."""
-        if self.heldout is None:
-            return ""
-        with torch.no_grad():
-            values = [self.agent.online(torch.as_tensor(chunk, device=self.device)).max(dim=1).values
-                      for chunk in np.array_split(self.heldout, max(1, len(self.heldout) // 256))]
-        return torch.cat(values).mean().item()
-
     def periodic_eval(self) -> None:
-        c, n = self.config, self.counters
-        result = evaluate(self.agent.online, c, episodes=c.periodic_eval_episodes, epsilon=c.eval_epsilon,
-                          seed=periodic_eval_seed(c.seed, n.steps), device=self.device)
-        self.metrics.evaluation({"frames": self.frames, "steps": n.steps, "updates": n.updates,
-                                 "episodes": len(result.scores), "epsilon": result.epsilon,
-                                 "mean": result.mean, "std": result.std,
-                                 "min": min(result.scores), "max": max(result.scores)})
+        n = self.counters
+        row = periodic_evaluation(self.agent.online, self.config, n.steps, self.device)
+        self.metrics.evaluation({"frames": self.frames, "steps": n.steps, "updates": n.updates, **row})
         self.metrics.flush()
 
     def _check_finite(self) -> None:
@@ -295,25 +276,22 @@ class Trainer:
         """Write a checkpoint directory (state + replay memory when the disk has room)."""
         self._check_finite()
         c = self.config
-        write_replay = self.replay.save if c.checkpoint_replay and self._room_for_replay() else None
+        fits, warning = checkpoint.replay_fits(self.run_dir, self.replay) if c.checkpoint_replay else (False, "")
+        if c.checkpoint_replay and not fits and not self.replay_warning_given:  # said once per run
+            print(warning, flush=True)
+            self.replay_warning_given = True
+        write_replay = self.replay.save if fits else None
         try:
             return checkpoint.save_run_checkpoint(self.run_dir, self.frames, capture(self), write_replay,
                                                   keep=c.keep_checkpoints)
         except OSError as e:  # the partial checkpoint is already removed
             raise checkpoint.write_failed(self.run_dir, f"the checkpoint at {self.frames:,} frames", e) from None
 
-    def _room_for_replay(self) -> bool:
-        fits, warning = checkpoint.replay_fits(self.run_dir, self.replay)
-        if not fits and not self.replay_warning_given:
-            print(warning, flush=True)
-            self.replay_warning_given = True
-        return fits
-
     def save_model(self) -> None:
         try:
             checkpoint.save_model(self.run_dir / rundir.MODEL_FILE, self.agent.online, self.config, self.env.num_actions,
                                   frames=self.frames, updates=self.counters.updates)
-            write_text(self.run_dir / rundir.SUMMARY_FILE, json.dumps({
-                "frames": self.frames, **self.counters.__dict__, "protocol": self.protocol.to_dict()}, indent=2) + "\n")
+            rundir.write_summary(self.run_dir, {"frames": self.frames, **self.counters.__dict__,
+                                                "protocol": self.protocol.to_dict()})
         except OSError as e:
             raise checkpoint.write_failed(self.run_dir, e.filename or str(self.run_dir / rundir.MODEL_FILE), e) from None
