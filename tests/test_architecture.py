@@ -61,3 +61,23 @@ def test_the_readme_s_file_map_names_every_module_and_only_those():
     listed = set(re.findall(r"^\| `(src/atari_dqn/[\w/]+\.py)`", text, flags=re.M))
     modules = {str(p.relative_to(ROOT)) for p in PACKAGE.rglob("*.py") if p.name != "__init__.py"}
     assert listed == modules, {"not in the README": sorted(modules - listed), "gone": sorted(listed - modules)}
+
+
+def test_the_api_keeps_every_public_name_it_had_before_the_move():
+    """User code written against 0.2.0's atari_dqn.api keeps working: each name is still there, and is
+    the one object the package uses (a re-export, not a copy)."""
+    from atari_dqn import api
+    from atari_dqn.config import Config
+    from atari_dqn.errors import UserError
+    from atari_dqn.runs import evaluate, policy, rundir, start, stopping
+
+    before = {"Config": Config, "EvalResult": evaluate.EvalResult, "Policy": policy.Policy,
+              "TrainResult": stopping.TrainResult, "UserError": UserError, "default_run_dir": rundir.default_run_dir,
+              "load_policy": policy.load_policy, "describe_network": policy.describe_network,
+              "train": start.train, "resume": start.resume, "start_line": start.start_line,
+              "run_directory_kind": start.run_directory_kind}
+    for name, thing in before.items():
+        assert getattr(api, name) is thing, name
+    for name in ("evaluate", "make_config", "resolve_device"):  # the API's own checked wrappers
+        assert callable(getattr(api, name)), name
+    assert set(before) | {"evaluate", "make_config", "resolve_device"} <= set(api.__all__)
