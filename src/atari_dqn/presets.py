@@ -1,0 +1,113 @@
+"""The agents: each preset's settings, as changes to the Nature DQN defaults of `config.Config`,
+and the line `atari-dqn agents` prints for each.
+
+This module is data only and imports nothing of the package; `atari_dqn.config` imports it (and
+re-exports every name here), builds a `Config` from a preset (`make_config`) and checks the values.
+A preset names each setting by its `Config` field; `make_config` refuses a name that is not one.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+# What the `report` preset follows: a student report, not a paper (docs/deviations.md lists its choices).
+REPORT_TITLE = ("Playing ATARI with Reinforcement Learning: Comprehensive Analysis and Implementation of a "
+                "Pioneering Research Paper in Deep Reinforcement Learning")
+
+
+# Each agent's settings, as changes to the Nature table (Mnih et al. 2015, Extended Data Table 1).
+# The successors follow their papers' Atari settings, each paper named beside its preset;
+# docs/deviations.md lists every departure, and the report preset's choices.
+def _ADAM(learning_rate: float, epsilon: float = 0.01 / 32) -> dict[str, Any]:  # noqa: N802
+    return {"optimizer": "adam", "learning_rate": learning_rate, "adam_epsilon": epsilon, "loss_reduction": "mean"}
+
+
+_TUNED_DOUBLE = {"target_update_period_steps": 30_000, "epsilon_end": 0.01, "eval_epsilon": 0.001}
+PRESETS: dict[str, dict[str, Any]] = {
+    "nature": {},
+    "report": {
+        "batch_size": 64,
+        "rmsprop_squared_gradient_momentum": 0.99,
+        "rmsprop_min_squared_gradient": 1e-8,
+        "rmsprop_centered": False,
+        "epsilon_schedule": "exponential",
+        "eval_episodes": 10,
+        "eval_epsilon": 0.01,
+    },
+    # van Hasselt et al. 2016, the tuned Double DQN of its section 6.
+    "double": {"double": True, **_TUNED_DOUBLE},
+    # Wang et al. 2016, "Duel Clip": on tuned Double DQN, a lower learning rate, gradients clipped to 10.
+    "dueling": {"dueling": True, "double": True, **_TUNED_DOUBLE, "learning_rate": 0.0000625, "max_grad_norm": 10.0},
+    # Schaul et al. 2016, proportional variant: on tuned Double DQN, the learning rate divided by 4.
+    "prioritized": {"replay": "prioritized", "double": True, **_TUNED_DOUBLE, "learning_rate": 0.00025 / 4,
+                    "priority_alpha": 0.6, "priority_beta_start": 0.4},
+    # Fortunato et al. 2018, NoisyNet-DQN: Nature DQN with noisy layers in place of epsilon-greedy.
+    "noisy": {"noisy": True, "noisy_sigma0": 0.5, "epsilon_start": 0.0, "epsilon_end": 0.0, "eval_epsilon": 0.0},
+    # Vieillard et al. 2020, M-DQN on Dopamine's DQN (Adam, 20K-step start, 8K-step target period).
+    "mdqn": {"munchausen": True, "munchausen_tau": 0.03, "munchausen_alpha": 0.9, "munchausen_clip": -1.0,
+             "optimizer": "adam", "learning_rate": 0.00005, "adam_epsilon": 0.01 / 32,
+             "replay_start_steps": 20_000, "target_update_period_steps": 8_000, "epsilon_end": 0.01,
+             "epsilon_decay_after_replay_start_steps": 250_000, "eval_epsilon": 0.001, "loss_reduction": "mean"},
+    # The distributional agents, on Nature DQN's schedule with DQN Zoo's epsilons (0.01, eval 0.001)
+    # and the papers' Adam; their losses are averaged over the minibatch, as Adam's 0.01/32 assumes.
+    # Bellemare et al. 2017: 51 atoms on [-10, 10].
+    "c51": {"distribution": "c51", "c51_atoms": 51, "c51_v_min": -10.0, "c51_v_max": 10.0, **_ADAM(0.00025),
+            "epsilon_end": 0.01, "eval_epsilon": 0.001},
+    # Dabney et al. 2018a: 200 quantiles, kappa 1.
+    "qrdqn": {"distribution": "qr", "qr_quantiles": 200, "quantile_kappa": 1.0, **_ADAM(0.00005),
+              "epsilon_end": 0.01, "eval_epsilon": 0.001},
+    # Dabney et al. 2018b: N = N' = 64, K = 32, 64 cosines, kappa 1.
+    "iqn": {"distribution": "iqn", "iqn_tau_samples": 64, "iqn_target_tau_samples": 64, "iqn_acting_tau_samples": 32,
+            "iqn_embedding_dim": 64, "quantile_kappa": 1.0, **_ADAM(0.00005), "epsilon_end": 0.01,
+            "eval_epsilon": 0.001},
+    # Hessel et al. 2018, Table 1: all six on one agent; 80K frames before learning, target every
+    # 32K frames, no epsilon (noisy layers explore), eval epsilon 0.001 as in its evaluation.
+    "rainbow": {"double": True, "replay": "prioritized", "priority_alpha": 0.5, "priority_beta_start": 0.4,
+                "dueling": True, "n_step": 3, "noisy": True, "noisy_sigma0": 0.5, "distribution": "c51",
+                "c51_atoms": 51, "c51_v_min": -10.0, "c51_v_max": 10.0, **_ADAM(0.0000625, 1.5e-4),
+                "replay_start_steps": 20_000, "target_update_period_steps": 8_000,
+                "epsilon_start": 0.0, "epsilon_end": 0.0, "eval_epsilon": 0.001},
+    # Dopamine's rainbow.gin: n-step + prioritized (priority sqrt(loss), weights 1/sqrt(P): alpha
+    # 0.5 and a fixed beta of 0.5) + C51 only, on Dopamine's schedule and the sticky protocol.
+    "dopamine-rainbow": {"protocol": "sticky", "replay": "prioritized", "priority_alpha": 0.5,
+                         "priority_beta_start": 0.5, "priority_beta_end": 0.5, "n_step": 3, "distribution": "c51",
+                         "c51_atoms": 51, "c51_v_min": -10.0, "c51_v_max": 10.0, **_ADAM(0.0000625, 1.5e-4),
+                         "replay_start_steps": 20_000, "target_update_period_steps": 8_000, "epsilon_end": 0.01,
+                         "epsilon_decay_after_replay_start_steps": 250_000, "eval_epsilon": 0.001},
+    # van Hasselt et al. 2019, Data-Efficient Rainbow, as Kaixhin/Rainbow runs it (the paper's
+    # settings): one env, one update per agent step, 20-step
+    # returns, the small network, on the Atari 100k protocol, evaluated greedily on the mean weights.
+    "der": {"protocol": "atari100k", "total_frames": 400_000, "num_envs": 1, "double": True, "dueling": True,
+            "noisy": True, "noisy_sigma0": 0.1, "noisy_eval": "mean", "distribution": "c51", "c51_atoms": 51,
+            "c51_v_min": -10.0, "c51_v_max": 10.0, "n_step": 20, "replay": "prioritized", "priority_alpha": 0.5,
+            "priority_beta_start": 0.4, "replay_capacity_steps": 100_000, "replay_start_steps": 1_600,
+            "update_period_steps": 1, "target_update_period_steps": 2_000, **_ADAM(0.0001, 1.5e-4),
+            "max_grad_norm": 10.0, "torso": "data-efficient", "hidden_units": 256, "epsilon_start": 0.0,
+            "epsilon_end": 0.0, "eval_epsilon": 0.0, "eval_episodes": 100, "checkpoint_period_frames": 100_000},
+}
+
+# One line per agent for `atari-dqn agents`: its paper and what differs from `nature`.
+AGENT_SUMMARIES: dict[str, str] = {
+    "nature": "Mnih et al. 2015, Nature DQN as published (the defaults)",
+    "report": "the DemonAttack student report: batch 64, plain RMSProp, exponential epsilon decay",
+    "double": "van Hasselt et al. 2016, tuned Double DQN: online argmax for the target, 30K-step target "
+              "period, epsilon 0.01 (eval 0.001)",
+    "dueling": "Wang et al. 2016, dueling head on tuned Double DQN, lr 6.25e-5, gradient norm clipped to 10",
+    "prioritized": "Schaul et al. 2016, proportional prioritized replay (alpha 0.6, beta 0.4 to 1) on tuned "
+                   "Double DQN, lr 6.25e-5",
+    "noisy": "Fortunato et al. 2018, NoisyNet-DQN: noisy head layers (sigma0 0.5) instead of epsilon-greedy",
+    "mdqn": "Vieillard et al. 2020, Munchausen DQN (tau 0.03, alpha 0.9, clip -1) with Adam lr 5e-5 on "
+            "Dopamine's DQN settings",
+    "c51": "Bellemare et al. 2017, C51: a categorical return distribution on 51 atoms in [-10, 10], "
+           "cross-entropy loss, Adam lr 2.5e-4, epsilon 0.01 (eval 0.001)",
+    "qrdqn": "Dabney et al. 2018, QR-DQN: 200 return quantiles, quantile Huber loss, Adam lr 5e-5, "
+             "epsilon 0.01 (eval 0.001)",
+    "iqn": "Dabney et al. 2018, IQN: quantiles at sampled fractions (N = N' = 64, K = 32), Adam lr 5e-5, "
+           "epsilon 0.01 (eval 0.001)",
+    "rainbow": "Hessel et al. 2018, Rainbow: double, prioritized, dueling, 3-step, noisy, C51; Adam lr 6.25e-5; "
+               "learning after 80K frames, target every 32K frames",
+    "dopamine-rainbow": "Dopamine's Rainbow: 3-step, prioritized, C51 only, Adam lr 6.25e-5, epsilon 0.01 "
+                        "over 1M frames, sticky actions",
+    "der": "van Hasselt et al. 2019, Data-Efficient Rainbow for Atari 100k: one update per agent step, 20-step "
+           "returns, a small network, 400K frames, 100 greedy evaluation episodes",
+}
