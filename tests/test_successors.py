@@ -186,6 +186,17 @@ def test_every_agent_has_a_summary_and_its_own_settings():
     assert all(configs[name].preset == name for name in PRESETS)  # the run's config records the agent
 
 
+def test_mdqn_trains_and_is_evaluated_under_dopamine_s_protocol():
+    """Vieillard et al. 2020 ran M-DQN on Dopamine's Atari setup: sticky actions 0.25, no life-loss
+    terminal, no no-op starts, episodes cut at 27,000 agent steps (108,000 frames)."""
+    mdqn = make_config("mdqn")
+    protocol = envs.PROTOCOLS[mdqn.protocol]
+    assert mdqn.protocol == "sticky"
+    assert (protocol.repeat_action_probability, protocol.life_loss_terminal) == (0.25, False)
+    assert mdqn.noop_max_steps == 0
+    assert mdqn.max_episode_frames == protocol.eval_max_episode_frames == 27_000 * mdqn.action_repeat_frames
+
+
 @pytest.mark.parametrize("changes, message", [
     ({"munchausen": True, "double": True}, "munchausen and double"),
     ({"munchausen": True, "n_step": 3}, "n_step"),

@@ -43,8 +43,10 @@ PRESETS: dict[str, dict[str, Any]] = {
                     "priority_alpha": 0.6, "priority_beta_start": 0.4},
     # Fortunato et al. 2018, NoisyNet-DQN: Nature DQN with noisy layers in place of epsilon-greedy.
     "noisy": {"noisy": True, "noisy_sigma0": 0.5, "epsilon_start": 0.0, "epsilon_end": 0.0, "eval_epsilon": 0.0},
-    # Vieillard et al. 2020, M-DQN on Dopamine's DQN (Adam, 20K-step start, 8K-step target period).
-    "mdqn": {"munchausen": True, "munchausen_tau": 0.03, "munchausen_alpha": 0.9, "munchausen_clip": -1.0,
+    # Vieillard et al. 2020, M-DQN on Dopamine's DQN (Adam, 20K-step start, 8K-step target period)
+    # and Dopamine's Atari setup: sticky actions 0.25, no life-loss terminal, no no-op starts,
+    # episodes cut at 27,000 agent steps (the default max_episode_frames of 108,000 frames).
+    "mdqn": {"protocol": "sticky", "noop_max_steps": 0, "munchausen": True, "munchausen_tau": 0.03, "munchausen_alpha": 0.9, "munchausen_clip": -1.0,
              "optimizer": "adam", "learning_rate": 0.00005, "adam_epsilon": 0.01 / 32,
              "replay_start_steps": 20_000, "target_update_period_steps": 8_000, "epsilon_end": 0.01,
              "epsilon_decay_after_replay_start_steps": 250_000, "eval_epsilon": 0.001, "loss_reduction": "mean"},
@@ -97,7 +99,7 @@ AGENT_SUMMARIES: dict[str, str] = {
                    "Double DQN, lr 6.25e-5",
     "noisy": "Fortunato et al. 2018, NoisyNet-DQN: noisy head layers (sigma0 0.5) instead of epsilon-greedy",
     "mdqn": "Vieillard et al. 2020, Munchausen DQN (tau 0.03, alpha 0.9, clip -1) with Adam lr 5e-5 on "
-            "Dopamine's DQN settings",
+            "Dopamine's DQN settings, sticky actions, no no-op starts",
     "c51": "Bellemare et al. 2017, C51: a categorical return distribution on 51 atoms in [-10, 10], "
            "cross-entropy loss, Adam lr 2.5e-4, epsilon 0.01 (eval 0.001)",
     "qrdqn": "Dabney et al. 2018, QR-DQN: 200 return quantiles, quantile Huber loss, Adam lr 5e-5, "
