@@ -354,3 +354,80 @@ def test_weights_saved_before_the_head_owned_the_hidden_layer_still_load():
     x = _frames()
     with torch.no_grad():
         torch.testing.assert_close(fresh(x), net(x))
+
+
+# --------------------------------------------------------------------------- shared output bias
+@pytest.mark.parametrize("dueling", [False, True])
+def test_a_shared_action_bias_is_one_number_that_no_action_difference_depends_on(dueling):
+    """van Hasselt et al. 2016, tuned Double DQN: "a single shared bias for all action values in the
+    top layer". Moving that one number moves every Q(s, a) alike, so Q(s, a) - Q(s, b) stays."""
+    torch.manual_seed(0)
+    net = QNetwork(6, dueling=dueling, shared_action_bias=True)
+    head = net.head
+    if dueling:  # the value stream's bias is the shared one; the advantages have none
+        assert head.advantage_out.bias is None and head.value_out.bias.shape == (1,)
+        shared = head.value_out.bias
+    else:
+        assert head.out.bias is None and head.out_bias.shape == (1,)
+        shared = head.out_bias
+    per_action = sum(p.numel() for p in QNetwork(6, dueling=dueling).parameters())
+    assert sum(p.numel() for p in net.parameters()) == per_action - 6 + (0 if dueling else 1)
+    x = _frames()
+    with torch.no_grad():
+        q = net(x)
+        shared.add_(3.0)
+        moved = net(x)
+    torch.testing.assert_close(moved - q, torch.full_like(q, 3.0))
+    torch.testing.assert_close(moved - moved[:, :1], q - q[:, :1])
+
+
+def test_the_double_preset_shares_its_output_bias_and_the_others_do_not():
+    assert make_config("double").shared_action_bias
+    for agent in ("nature", "dueling", "prioritized", "c51", "rainbow"):
+        config = make_config(agent, {"precision": "fp32"})
+        assert not config.shared_action_bias, agent
+    net = build_network(make_config("double", {"precision": "fp32"}), 6)
+    assert net.head.out.bias is None and net.head.out_bias.shape == (1,)
+    c51 = build_network(make_config("c51", {"precision": "fp32", "shared_action_bias": True}), 6)
+    assert c51.head.out_bias.shape == (51,)  # one per atom, shared by the actions
+    assert c51(_frames()).shape == (B, 6)
+
+
+def test_a_shared_bias_with_noisy_layers_is_refused():
+    from atari_dqn.errors import UserError
+
+    with pytest.raises(UserError, match="shared_action_bias is built for plain output layers, not noisy"):
+        make_config("noisy", {"shared_action_bias": True})
+
+
+def test_a_model_with_a_shared_bias_round_trips_and_one_saved_before_the_switch_still_loads(tmp_path):
+    import json
+
+    from safetensors.torch import save_file
+
+    from atari_dqn.runs.checkpoint import CHECKSUM_KEY, MODEL_FORMAT, _checksum, load_model, save_model
+
+    config = make_config("double", {"precision": "fp32"})
+    net = build_network(config, 6)
+    save_model(tmp_path / "shared.safetensors", net, config, 6)
+    tensors, loaded, actions = load_model(tmp_path / "shared.safetensors")
+    assert loaded.shared_action_bias and "head.out_bias" in tensors and "head.out.bias" not in tensors
+    fresh = build_network(loaded, actions)
+    fresh.load_state_dict(tensors, strict=True)
+    x = _frames()
+    with torch.no_grad():
+        assert torch.equal(fresh(x), net(x))
+
+    # a double run's model written before the setting existed: per-action biases, no key in its config
+    old_net = build_network(config.replace(shared_action_bias=False), 6)
+    old_tensors = {k: v.contiguous() for k, v in old_net.state_dict().items()}
+    old_config = {k: v for k, v in config.to_dict().items() if k != "shared_action_bias"}
+    metadata = {"format": MODEL_FORMAT, "config": json.dumps(old_config), "num_actions": "6"}
+    metadata[CHECKSUM_KEY] = _checksum(old_tensors, metadata)
+    save_file(old_tensors, str(tmp_path / "old.safetensors"), metadata=metadata)
+    tensors, loaded, actions = load_model(tmp_path / "old.safetensors")
+    assert not loaded.shared_action_bias
+    played = build_network(loaded, actions)
+    played.load_state_dict(tensors, strict=True)
+    with torch.no_grad():
+        assert torch.equal(played(x), old_net(x))

@@ -27,8 +27,10 @@ SUCCESSORS = ["double", "dueling", "prioritized", "noisy", "mdqn", "c51", "qrdqn
 
 
 def agent_with_values(preset: str, online_bias, target_bias, **overrides) -> Agent:
-    """An agent whose networks output exactly the given biases whatever the state (zero output weights)."""
-    agent = Agent(len(online_bias), make_config(preset, {"precision": "fp32", **overrides}), CPU)
+    """An agent whose networks output exactly the given biases whatever the state (zero output weights):
+    one bias per action, so not the tuned Double DQN's single shared one."""
+    agent = Agent(len(online_bias), make_config(preset, {"precision": "fp32", "shared_action_bias": False,
+                                                         **overrides}), CPU)
     for net, bias in ((agent.online, online_bias), (agent.target, target_bias)):
         with torch.no_grad():
             net.head.out.weight.zero_()

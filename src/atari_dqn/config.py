@@ -88,6 +88,10 @@ class Config:
     # DQN's successors: each one switch (docs/deviations.md says where each departs from its paper).
     double: bool = _f(False, "Double DQN: the online network picks the bootstrap action, the target network values it")
     dueling: bool = _f(False, "dueling head: Q = V + (A - mean A), two streams of 512 units")
+    shared_action_bias: bool = _f(False, "one output bias shared by all actions instead of one per action, so "
+                                  "actions differ only by their weights (tuned Double DQN, van Hasselt et al. "
+                                  "2016); dueling: the advantage layer has no biases, the value stream's is the "
+                                  "shared one")
     n_step: int = _f(1, "transitions summed into one return before bootstrapping (cut at terminals)", min=1, max=100)
     noisy: bool = _f(False, "noisy linear layers in the head (factorized Gaussian); explore by their noise")
     noisy_sigma0: float = _f(0.5, "initial noise scale of the noisy layers (sigma = sigma0 / sqrt(fan_in))",
@@ -172,6 +176,9 @@ class Config:
         if self.distribution != "none" and self.munchausen:
             raise UserError(f"munchausen and distribution={self.distribution} do not combine here: its soft "
                             f"target is defined on one Q per action (M-IQN is not built)")
+        if self.shared_action_bias and self.noisy:
+            raise UserError("shared_action_bias is built for plain output layers, not noisy ones (a noisy "
+                            "layer's bias carries noise of its own)")
         if not self.c51_v_min < self.c51_v_max:
             raise UserError(f"c51_v_min ({self.c51_v_min}) must be below c51_v_max ({self.c51_v_max})")
         need = min_slots_per_stream(self.history_frames, self.n_step)

@@ -34,8 +34,11 @@ PRESETS: dict[str, dict[str, Any]] = {
         "eval_episodes": 10,
         "eval_epsilon": 0.01,
     },
-    # van Hasselt et al. 2016, the tuned Double DQN of its section 6.
-    "double": {"double": True, **_TUNED_DOUBLE},
+    # van Hasselt et al. 2016, the tuned Double DQN of its section "Robustness to Human starts":
+    # target copied every 30,000 frames (agent steps, as Nature's 10,000), epsilon 0.01 (eval
+    # 0.001), and "a single shared bias for all action values in the top layer of the network".
+    # The dueling and prioritized papers build on tuned Double DQN but do not name the shared bias.
+    "double": {"double": True, **_TUNED_DOUBLE, "shared_action_bias": True},
     # Wang et al. 2016, "Duel Clip": on tuned Double DQN, a lower learning rate, gradients clipped to 10.
     "dueling": {"dueling": True, "double": True, **_TUNED_DOUBLE, "learning_rate": 0.0000625, "max_grad_norm": 10.0},
     # Schaul et al. 2016, proportional variant: on tuned Double DQN, the learning rate divided by 4.
@@ -93,7 +96,7 @@ AGENT_SUMMARIES: dict[str, str] = {
     "nature": "Mnih et al. 2015, Nature DQN as published (the defaults)",
     "report": "the DemonAttack student report: batch 64, plain RMSProp, exponential epsilon decay",
     "double": "van Hasselt et al. 2016, tuned Double DQN: online argmax for the target, 30K-step target "
-              "period, epsilon 0.01 (eval 0.001)",
+              "period, epsilon 0.01 (eval 0.001), one output bias shared by all actions",
     "dueling": "Wang et al. 2016, dueling head on tuned Double DQN, lr 6.25e-5, gradient norm clipped to 10",
     "prioritized": "Schaul et al. 2016, proportional prioritized replay (alpha 0.6, beta 0.4 to 1) on tuned "
                    "Double DQN, lr 6.25e-5",

@@ -10,7 +10,13 @@ change:
   Q = V + (A - mean_a A) (Wang et al. 2016), with the gradient entering the torso scaled by
   1/sqrt(2) as the paper did;
 - either with `noisy` linear layers: factorized Gaussian noise on every weight and bias
-  (Fortunato et al. 2018), redrawn by `reset_noise` from a generator the caller owns.
+  (Fortunato et al. 2018), redrawn by `reset_noise` from a generator the caller owns;
+- either with a `shared_bias` (van Hasselt et al. 2016's tuned Double DQN: "a single shared bias
+  for all action values in the top layer"): the plain head's output layer has one bias for all
+  actions (one per output, M, shared by the A actions) instead of one per action, so the
+  actions' values differ only through their weights. In a dueling head the value stream already
+  is that shared term; there the advantage layer loses its per-action biases (a shared one would
+  cancel in A - mean A).
 
 The head gives M numbers per action, as the value head (`values.py`: none, c51, qr, iqn) asks:
 one Q, 51 atoms' logits, 200 quantiles. IQN puts a `TauEmbedding` between torso and head: the
@@ -129,20 +135,36 @@ def _linear(in_features: int, out_features: int, noisy_sigma0: float | None) -> 
 
 
 class PlainHead(nn.Module):
-    """fc 512 + ReLU (`hidden`), then a linear layer to M values per action (`values`: B, A * M)."""
+    """fc 512 + ReLU (`hidden`), then a linear layer to M values per action (`values`: B, A * M).
+
+    With `shared_bias` the output layer has no bias of its own; `out_bias` (M numbers, one for
+    each output, drawn like a bias: uniform in +-1/sqrt(hidden units)) is added to every action's.
+    """
 
     def __init__(self, in_features: int, num_actions: int, noisy_sigma0: float | None = None,
-                 outputs_per_action: int = 1, hidden_units: int = HIDDEN_UNITS) -> None:
+                 outputs_per_action: int = 1, hidden_units: int = HIDDEN_UNITS, *, shared_bias: bool = False) -> None:
         super().__init__()
         self.hidden_layer = nn.Sequential(_linear(in_features, hidden_units, noisy_sigma0), nn.ReLU())
-        self.out = _linear(hidden_units, num_actions * outputs_per_action, noisy_sigma0)
+        self.outputs_per_action = outputs_per_action
+        self.out_bias: nn.Parameter | None = None
+        if shared_bias:
+            if noisy_sigma0 is not None:
+                raise ValueError("a shared output bias is built for plain linear layers, not noisy ones")
+            self.out = nn.Linear(hidden_units, num_actions * outputs_per_action, bias=False)
+            bound = 1.0 / math.sqrt(hidden_units)
+            self.out_bias = nn.Parameter(torch.empty(outputs_per_action).uniform_(-bound, bound))
+        else:
+            self.out = _linear(hidden_units, num_actions * outputs_per_action, noisy_sigma0)
         self.hidden_features = hidden_units
 
     def hidden(self, features: torch.Tensor) -> torch.Tensor:
         return self.hidden_layer(features)
 
     def values(self, hidden: torch.Tensor) -> torch.Tensor:
-        return self.out(hidden)
+        out = self.out(hidden)
+        if self.out_bias is None:
+            return out
+        return (out.view(len(hidden), -1, self.outputs_per_action) + self.out_bias).view(len(hidden), -1)
 
 
 class DuelingHead(nn.Module):
@@ -151,16 +173,24 @@ class DuelingHead(nn.Module):
 
     The hidden output is both streams side by side (B, 1024): value stream first. The gradient
     that flows back into the torso is scaled by 1/sqrt(2), as in the paper (section 4.2).
+
+    With `shared_bias` the advantage layer has no biases: the value stream's bias is the one
+    shared by all actions (one per-action bias shared by all would cancel in A - mean A).
     """
 
     def __init__(self, in_features: int, num_actions: int, noisy_sigma0: float | None = None,
-                 outputs_per_action: int = 1, hidden_units: int = HIDDEN_UNITS) -> None:
+                 outputs_per_action: int = 1, hidden_units: int = HIDDEN_UNITS, *, shared_bias: bool = False) -> None:
         super().__init__()
         self.num_actions, self.outputs_per_action, self.units = num_actions, outputs_per_action, hidden_units
         self.value_hidden = nn.Sequential(_linear(in_features, hidden_units, noisy_sigma0), nn.ReLU())
         self.advantage_hidden = nn.Sequential(_linear(in_features, hidden_units, noisy_sigma0), nn.ReLU())
         self.value_out = _linear(hidden_units, outputs_per_action, noisy_sigma0)
-        self.advantage_out = _linear(hidden_units, num_actions * outputs_per_action, noisy_sigma0)
+        if shared_bias:
+            if noisy_sigma0 is not None:
+                raise ValueError("a shared output bias is built for plain linear layers, not noisy ones")
+            self.advantage_out: nn.Module = nn.Linear(hidden_units, num_actions * outputs_per_action, bias=False)
+        else:
+            self.advantage_out = _linear(hidden_units, num_actions * outputs_per_action, noisy_sigma0)
         self.hidden_features = 2 * hidden_units
 
     def hidden(self, features: torch.Tensor) -> torch.Tensor:
@@ -203,7 +233,8 @@ class QNetwork(nn.Module):
     def __init__(self, num_actions: int, history_frames: int = 4,
                  frame_shape: tuple[int, int] = (84, 84), *, bf16: bool = False, dueling: bool = False,
                  noisy_sigma0: float | None = None, value: ValueHead | None = None, torso: str = "nature",
-                 hidden_units: int = HIDDEN_UNITS, channels_last: bool | None = None) -> None:
+                 hidden_units: int = HIDDEN_UNITS, channels_last: bool | None = None,
+                 shared_action_bias: bool = False) -> None:
         super().__init__()
         self.num_actions = num_actions
         self.bf16 = bf16
@@ -217,7 +248,8 @@ class QNetwork(nn.Module):
             self.register_buffer("acting_taus", (torch.arange(acting, dtype=torch.float32) + 0.5) / acting,
                                  persistent=False)
         self.head = HEADS["dueling" if dueling else "plain"](self.torso.out_features, num_actions, noisy_sigma0,
-                                                             self.value.outputs, hidden_units)
+                                                             self.value.outputs, hidden_units,
+                                                             shared_bias=shared_action_bias)
         self.noisy_layers = [m for m in self.modules() if isinstance(m, NoisyLinear)]
         self.eval_noise = True  # noisy layers keep their noise in eval mode (build_network: config.noisy_eval)
         if self.channels_last:
@@ -310,7 +342,7 @@ def build_network(config: Any, num_actions: int, device: torch.device | str = "c
     network = QNetwork(num_actions, config.history_frames, bf16=bf16,
                        dueling=config.dueling, noisy_sigma0=config.noisy_sigma0 if config.noisy else None,
                        value=make_value(config), torso=config.torso, hidden_units=config.hidden_units,
-                       channels_last=bf16 or device.type == "cpu")
+                       channels_last=bf16 or device.type == "cpu", shared_action_bias=config.shared_action_bias)
     network.eval_noise = config.noisy_eval == "noise"
     return network.to(device)
 
