@@ -457,9 +457,19 @@ def test_uniform_over_sampleable_transitions():
     assert chi2 < dof + 6 * np.sqrt(2 * dof)
 
 
+def checkpoint_round_trip(mem: ReplayMemory, restored: ReplayMemory, path) -> None:
+    """The checkpoint's path (runs/train.py): the memory's file, and beside it, in the run's state,
+    the sampling RNG and the sampler's scalars (through pickle, as torch.save would)."""
+    mem.save(path)
+    state = pickle.loads(pickle.dumps({"replay_rng": mem.rng.bit_generator.state, "sampler": mem.sampler.state_dict()}))
+    restored.rng.bit_generator.state = state["replay_rng"]
+    restored.sampler.load_state_dict(state["sampler"])
+    restored.load(path)
+
+
 @SAMPLERS
-def test_state_dict_round_trip_gives_identical_samples(prioritized):
-    """Invariant 8: a restored memory (through pickle, as a checkpoint would) samples identically."""
+def test_checkpoint_round_trip_gives_identical_samples(prioritized, tmp_path):
+    """Invariant 8: a memory restored from a checkpoint samples identically."""
     args = dict(capacity=3 * 30, streams=3, n_step=3, prioritized=prioritized)
     mem = make_memory(**args, seed=8)
     sim = Sim(mem, seed=8, lengths=(1, 10), p_life_loss=0.1)
@@ -468,7 +478,7 @@ def test_state_dict_round_trip_gives_identical_samples(prioritized):
     mem.update_priorities(batch, np.arange(32) / 7.0)  # uneven priorities (ignored by a uniform sampler)
     mem.sample(17)  # move the RNG off its seed
     restored = make_memory(**args, seed=123)
-    restored.load_state_dict(pickle.loads(pickle.dumps(mem.state_dict())))
+    checkpoint_round_trip(mem, restored, tmp_path / "replay.npz")
     assert len(restored) == len(mem)
 
     def same(a: Batch, b: Batch) -> None:
@@ -484,10 +494,10 @@ def test_state_dict_round_trip_gives_identical_samples(prioritized):
     check_batch(sim, restored.sample(64), 64)
 
 
-def test_load_state_dict_rejects_a_different_shape():
-    state = make_memory(capacity=60, streams=3).state_dict()
-    with pytest.raises(ValueError):
-        make_memory(capacity=90, streams=3).load_state_dict(state)
+def test_load_rejects_a_file_of_a_different_shape(tmp_path):
+    make_memory(capacity=60, streams=3).save(tmp_path / "replay.npz")
+    with pytest.raises(ValueError, match="layout"):
+        make_memory(capacity=90, streams=3).load(tmp_path / "replay.npz")
 
 
 @pytest.mark.parametrize("fill", ["nothing", "first stack only"])
@@ -532,8 +542,12 @@ def test_memory_footprint_per_transition():
     assert 84 * 84 * capacity <= mem.nbytes() <= 7_200 * capacity
 
 
+@pytest.mark.parametrize("replay", ["uniform", "prioritized"])
 @pytest.mark.parametrize("capacity, streams, shape", [(10_000, 4, (84, 84)), (10_001, 3, (10, 12)), (64, 1, (84, 84))])
-def test_memory_bytes_predicts_what_the_memory_allocates(capacity, streams, shape):
+def test_memory_bytes_predicts_what_the_memory_allocates(capacity, streams, shape, replay):
     from atari_dqn.learning.replay import memory_bytes
+    from atari_dqn.learning.samplers import make_sampler
 
-    assert memory_bytes(capacity, streams, shape) == ReplayMemory(capacity, streams, frame_shape=shape).nbytes()
+    sampler = make_sampler(replay, capacity // streams * streams)
+    memory = ReplayMemory(capacity, streams, frame_shape=shape, sampler=sampler)
+    assert memory_bytes(capacity, streams, shape, replay=replay) == memory.nbytes()

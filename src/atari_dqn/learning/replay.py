@@ -22,13 +22,12 @@ from __future__ import annotations
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from atari_dqn.config import Config, min_slots_per_stream
 from atari_dqn.errors import UserError
-from atari_dqn.learning.samplers import UniformSampler, make_sampler, tree_leaves
+from atari_dqn.learning.samplers import UniformSampler, make_sampler, sampler_bytes
 
 _SLOT_ARRAYS = ("actions", "rewards", "terminal", "valid", "final")
 
@@ -48,13 +47,12 @@ class Batch:
 
 
 def memory_bytes(capacity_steps: int, num_streams: int, frame_shape: tuple[int, int] = (84, 84), *,
-                 prioritized: bool = False) -> int:
+                 replay: str = "uniform") -> int:
     """What a `ReplayMemory(capacity_steps, num_streams, frame_shape)` holds in RAM once filled:
-    per slot one frame, the action (1 byte), the reward (4) and three flags (1 each); with
-    prioritized sampling, its sum tree (two float64 nodes per leaf, leaves rounded up to a power of 2)."""
+    per slot one frame, the action (1 byte), the reward (4) and three flags (1 each), and what the
+    sampler that the config's `replay` names holds (`samplers.sampler_bytes`)."""
     slots = capacity_steps // num_streams * num_streams
-    tree = 2 * tree_leaves(slots) * 8 if prioritized else 0
-    return slots * (int(np.prod(frame_shape)) + 1 + 4 + 3) + num_streams * 8 + tree
+    return slots * (int(np.prod(frame_shape)) + 1 + 4 + 3) + num_streams * 8 + sampler_bytes(replay, slots)
 
 
 class ReplayMemory:
@@ -119,9 +117,8 @@ class ReplayMemory:
         return int(self.valid.sum())
 
     def nbytes(self) -> int:
-        tree = self.sampler.tree.nodes.nbytes if self.sampler.prioritized else 0
-        return tree + sum(a.nbytes for a in (self.frames, self.actions, self.rewards, self.terminal, self.valid,
-                                             self.final, self.written))
+        arrays = (self.frames, self.actions, self.rewards, self.terminal, self.valid, self.final, self.written)
+        return self.sampler.nbytes() + sum(a.nbytes for a in arrays)
 
     def _stacks(self, streams: np.ndarray, positions: np.ndarray) -> np.ndarray:
         """The `history`-frame stacks whose newest frame is at absolute `positions`."""
@@ -159,26 +156,30 @@ class ReplayMemory:
         return ok, returns, discounts, positions + steps
 
     def sample(self, batch_size: int, beta: float = 1.0, max_tries: int = 100) -> Batch:
-        """A minibatch drawn by the sampler (uniform: over the sampleable transitions), with
-        importance weights at exponent `beta` for a prioritized one."""
+        """A minibatch drawn by the sampler (uniform: over the sampleable transitions), with the
+        sampler's importance weights at exponent `beta` (None for a uniform one)."""
+        m = self.slots_per_stream
         parts: list[tuple[np.ndarray, ...]] = []
+        chances: list[np.ndarray] = []  # each accepted sample's draw probability, when the sampler gives one
         have = 0
         for _ in range(max_tries):
-            s, p, prob = self.sampler.draw(self, batch_size - have)
+            flat, prob = self.sampler.draw(self.written, m, batch_size - have, self.rng)
+            s = flat // m
+            last = self.written[s] - 1  # the slot's newest use: its absolute position
+            p = last - (last - flat % m) % m
             ok, r, d, nxt = self._window(s, p)
-            # probabilities only matter to a prioritized sampler; a uniform one has none (s[ok] holds the place)
-            parts.append((s[ok], p[ok], r[ok], d[ok], nxt[ok], s[ok] if prob is None else prob[ok]))
+            parts.append((s[ok], p[ok], r[ok], d[ok], nxt[ok]))
+            if prob is not None:
+                chances.append(prob[ok])
             have += int(ok.sum())
             if have >= batch_size:
                 break
         else:
             raise ValueError("the replay memory holds no sampleable transition")
-        streams, positions, returns, discounts, next_positions, probabilities = (
+        streams, positions, returns, discounts, next_positions = (
             np.concatenate(cols)[:batch_size] for cols in zip(*parts))
-        m = self.slots_per_stream
-        weights = None
-        if self.sampler.prioritized:
-            weights = self.sampler.weights(probabilities, batch_size, int(np.count_nonzero(self.valid)), beta)
+        probabilities = np.concatenate(chances)[:batch_size] if chances else None
+        weights = self.sampler.weights(probabilities, self.valid, beta)
         return Batch(
             states=self._stacks(streams, positions),
             actions=self.actions[streams, positions % m].astype(np.int64),
@@ -194,35 +195,13 @@ class ReplayMemory:
         """Give the sampled transitions their new priorities (the sampler ignores them if uniform)."""
         self.sampler.update(batch.streams * self.slots_per_stream + batch.slots, priorities)
 
-    # ----------------------------------------------------------------- state
-    def state_dict(self) -> dict[str, Any]:
-        """Everything needed to restore the memory exactly, including its sampling RNG."""
-        return {
-            "frames": self.frames, "actions": self.actions, "rewards": self.rewards,
-            "terminal": self.terminal, "valid": self.valid, "final": self.final,
-            "written": self.written, "rng": self.rng.bit_generator.state,
-            **({"priorities": self.sampler.tree.leaves.copy(), "sampler": self.sampler.state_dict()}
-               if self.sampler.prioritized else {}),
-        }
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        for name in ("frames", "actions", "rewards", "terminal", "valid", "final", "written"):
-            target = getattr(self, name)
-            source = np.asarray(state[name])
-            if source.shape != target.shape:
-                raise ValueError(f"replay {name}: shape {source.shape} does not match {target.shape}")
-            target[...] = source
-        self.rng.bit_generator.state = state["rng"]
-        if self.sampler.prioritized:
-            self.sampler.tree.set_all(np.asarray(state["priorities"], dtype=np.float64))
-            self.sampler.load_state_dict(state["sampler"])
-
     # ----------------------------------------------------------------- files
     def save(self, path: Path) -> None:
         """Write the filled part of the memory to a deflate-compressed .npz (no pickle inside).
 
-        Frames compress about 30x at level 1, at about 0.5 GB/s here; the sampling RNG is not in
-        the file (the caller keeps `rng.bit_generator.state` with the rest of the run's state).
+        Frames compress about 30x at level 1, at about 0.5 GB/s here; the sampler's per-slot arrays
+        (`records`) go in the file, but not the sampling RNG nor the sampler's scalars: the caller keeps
+        `rng.bit_generator.state` and `sampler.state_dict()` with the rest of the run's state.
         """
         filled = int(min(self.written.max(), self.slots_per_stream))
         with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1, allowZip64=True) as zf:
@@ -236,8 +215,8 @@ class ReplayMemory:
                 put(f"frames_{k}", self.frames[k, :filled])
             for name in _SLOT_ARRAYS:
                 put(name, getattr(self, name)[:, :filled])
-            if self.sampler.prioritized:  # the tree's leaves; the sums are rebuilt from them on load
-                put("priorities", self.sampler.tree.leaves.reshape(self.num_streams, -1)[:, :filled])
+            for name, array in self.sampler.records(self.num_streams, filled).items():
+                put(name, array)
 
     def load(self, path: Path) -> None:
         """Fill this memory from a file written by `save`; a damaged or foreign file raises ValueError.
@@ -262,14 +241,10 @@ class ReplayMemory:
                 for name in _SLOT_ARRAYS:
                     target = getattr(self, name)
                     target[:, :filled] = _read_npy(zf, name, (self.num_streams, filled), target.dtype)
-                if self.sampler.prioritized:
-                    if "priorities.npy" not in zf.namelist():
-                        raise ValueError("the file holds no priorities, and this run samples by priority")
-                    leaves = np.zeros((self.num_streams, self.slots_per_stream))
-                    leaves[:, :filled] = _read_npy(zf, "priorities", (self.num_streams, filled), np.float64)
-                    if not np.isfinite(leaves).all() or leaves.min() < 0:
-                        raise ValueError("the file's priorities are not finite non-negative numbers")
-                    self.sampler.tree.set_all(leaves.reshape(-1))
+                names = set(zf.namelist())
+                self.sampler.load_records(
+                    lambda name, shape, dtype: _read_npy(zf, name, shape, dtype) if f"{name}.npy" in names else None,
+                    self.num_streams, filled)
                 self.written[:] = written
         except ValueError:
             raise
@@ -336,7 +311,7 @@ HEADROOM_BYTES = 2**30  # the networks, the envs and Python itself, beside the r
 def check_memory(config: Config) -> None:
     """Refuse a replay memory this machine cannot hold: numpy reserves it lazily, so without this
     a run would start and be killed hours later, when the memory fills up."""
-    need = memory_bytes(config.replay_capacity_steps, config.num_envs, prioritized=config.replay == "prioritized")
+    need = memory_bytes(config.replay_capacity_steps, config.num_envs, replay=config.replay)
     available = available_memory_bytes()
     if available is None or need + HEADROOM_BYTES <= available:
         return

@@ -1,9 +1,11 @@
 """Which transitions a minibatch holds: uniform, or prioritized by a sum tree (Schaul et al. 2016).
 
-The frame-once memory (`replay.py`) stores; a sampler chooses. A sampler hands the memory
-candidate start slots with the probability each was drawn with; the memory rejects the few
-that cannot be sampled yet (an n-step window still open, a stack overwritten at the ring's
-edge) and asks again for the rest. Slots are numbered flat over the K streams: stream * m + slot.
+The frame-once memory (`replay.py`) stores; a sampler chooses. The memory tells it which slots
+get frames and transitions, and hands it the frames written per stream, the valid slots and a
+numpy Generator; the sampler hands back candidate start slots with the probability each was drawn
+with (None: uniform). The memory rejects the few that cannot be sampled yet (an n-step window
+still open, a stack overwritten at the ring's edge) and asks again for the rest. Slots are
+numbered flat over the K streams: stream * m + slot, m the slots per stream.
 
 Prioritized replay, proportional variant: priority p_i = |delta_i| + epsilon, drawn with
 P(i) = p_i^alpha / sum_k p_k^alpha, each of the B draws from its own equal stratum of the total
@@ -14,12 +16,9 @@ moment its slot is overwritten by a new frame.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import Any, Callable
 
 import numpy as np
-
-if TYPE_CHECKING:
-    from atari_dqn.learning.replay import ReplayMemory
 
 
 def tree_leaves(size: int) -> int:
@@ -83,9 +82,7 @@ class SumTree:
 
 
 class UniformSampler:
-    """Every transition held is equally likely (Nature DQN); importance weights are all 1."""
-
-    prioritized = False
+    """Every transition held is equally likely (Nature DQN): no importance weights, nothing to learn."""
 
     def on_frames(self, flat_slots: np.ndarray) -> None:
         """New frames overwrote these slots (their transitions, if any, are gone)."""
@@ -93,36 +90,52 @@ class UniformSampler:
     def on_transitions(self, flat_slots: np.ndarray) -> None:
         """A transition now leaves each of these slots."""
 
-    def draw(self, memory: "ReplayMemory", needed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-        """Candidates for `needed` samples: (streams, absolute positions, probabilities or None)."""
+    def draw(self, written: np.ndarray, slots_per_stream: int, needed: int, rng: np.random.Generator
+             ) -> tuple[np.ndarray, np.ndarray | None]:
+        """Candidate flat slots for `needed` samples, given the frames `written` per stream, and the
+        probability each was drawn with (None: uniform)."""
         count = 2 * needed + 8  # about half the slots of a young memory cannot be sampled yet
-        sizes = np.minimum(memory.written, memory.slots_per_stream)
+        sizes = np.minimum(written, slots_per_stream)
         total = int(sizes.sum())
         if total == 0:
             raise ValueError("the replay memory is empty")
-        flat = memory.rng.integers(0, total, size=count)
+        flat = rng.integers(0, total, size=count)
         ends = np.cumsum(sizes)
         streams = np.searchsorted(ends, flat, side="right")
-        oldest = memory.written[streams] - sizes[streams]
-        return streams, oldest + flat - (ends[streams] - sizes[streams]), None
+        oldest = written[streams] - sizes[streams]
+        positions = oldest + flat - (ends[streams] - sizes[streams])
+        return streams * slots_per_stream + positions % slots_per_stream, None
 
-    def weights(self, probabilities: np.ndarray | None, count: int, held: int, beta: float) -> np.ndarray:
-        return np.ones(count, dtype=np.float32)
+    def weights(self, probabilities: np.ndarray | None, valid: np.ndarray, beta: float) -> np.ndarray | None:
+        """Importance weights of a minibatch drawn with `probabilities`, `valid` the slots holding a
+        transition; None: all 1."""
+        return None
 
     def update(self, flat_slots: np.ndarray, priorities: np.ndarray) -> None:
         """Nothing to learn from the losses."""
 
+    def nbytes(self) -> int:
+        """The RAM this sampler holds beside the memory's arrays."""
+        return 0
+
     def state_dict(self) -> dict[str, Any]:
+        """The sampler's scalars, for the run's state file (its per-slot arrays go in `records`)."""
         return {}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         pass
 
+    def records(self, num_streams: int, filled: int) -> dict[str, np.ndarray]:
+        """Per-slot arrays to save in the memory's file: name -> (num_streams, filled) array."""
+        return {}
+
+    def load_records(self, read: Callable[[str, tuple[int, ...], Any], np.ndarray | None],
+                     num_streams: int, filled: int) -> None:
+        """Restore what `records` saved; `read(name, shape, dtype)` gives None for a record the file lacks."""
+
 
 class PrioritizedSampler(UniformSampler):
     """Proportional prioritized replay over all K streams' slots (see the module docstring)."""
-
-    prioritized = True
 
     def __init__(self, num_slots: int, alpha: float = 0.6, epsilon: float = 1e-6) -> None:
         self.tree = SumTree(num_slots)
@@ -136,22 +149,19 @@ class PrioritizedSampler(UniformSampler):
     def on_transitions(self, flat_slots: np.ndarray) -> None:
         self.tree.set(flat_slots, self.max_priority ** self.alpha)
 
-    def draw(self, memory: "ReplayMemory", needed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    def draw(self, written: np.ndarray, slots_per_stream: int, needed: int, rng: np.random.Generator
+             ) -> tuple[np.ndarray, np.ndarray | None]:
         total = self.tree.total
         if total <= 0.0:
             raise ValueError("the replay memory holds no sampleable transition")
-        targets = (np.arange(needed) + memory.rng.random(needed)) * (total / needed)
+        targets = (np.arange(needed) + rng.random(needed)) * (total / needed)
         flat = np.minimum(self.tree.find(targets), self.tree.size - 1)
-        m = memory.slots_per_stream
-        streams, slots = flat // m, flat % m
-        last = memory.written[streams] - 1  # the slot's newest use: its absolute position
-        positions = last - (last - slots) % m
-        return streams, positions, self.tree.leaves[flat] / total
+        return flat, self.tree.leaves[flat] / total
 
-    def weights(self, probabilities: np.ndarray | None, count: int, held: int, beta: float) -> np.ndarray:
-        """(N P(i))^-beta, normalized by the minibatch's largest weight."""
+    def weights(self, probabilities: np.ndarray | None, valid: np.ndarray, beta: float) -> np.ndarray | None:
+        """(N P(i))^-beta, N the transitions held, normalized by the minibatch's largest weight."""
         assert probabilities is not None
-        w = (held * np.maximum(probabilities, 1e-300)) ** -beta
+        w = (int(np.count_nonzero(valid)) * np.maximum(probabilities, 1e-300)) ** -beta
         return (w / w.max()).astype(np.float32)
 
     def update(self, flat_slots: np.ndarray, priorities: np.ndarray) -> None:
@@ -159,6 +169,9 @@ class PrioritizedSampler(UniformSampler):
         p = np.abs(np.asarray(priorities, dtype=np.float64)) + self.epsilon
         self.max_priority = max(self.max_priority, float(p.max()))
         self.tree.set(flat_slots, p ** self.alpha)
+
+    def nbytes(self) -> int:
+        return self.tree.nodes.nbytes
 
     def state_dict(self) -> dict[str, Any]:
         return {"max_priority": self.max_priority}
@@ -169,7 +182,28 @@ class PrioritizedSampler(UniformSampler):
             raise ValueError(f"the sampler's max_priority {value!r} is not a positive number")
         self.max_priority = value
 
+    def records(self, num_streams: int, filled: int) -> dict[str, np.ndarray]:
+        """The tree's leaves; the sums are rebuilt from them on load."""
+        return {"priorities": self.tree.leaves.reshape(num_streams, -1)[:, :filled]}
+
+    def load_records(self, read: Callable[[str, tuple[int, ...], Any], np.ndarray | None],
+                     num_streams: int, filled: int) -> None:
+        found = read("priorities", (num_streams, filled), np.float64)
+        if found is None:
+            raise ValueError("the file holds no priorities, and this run samples by priority")
+        leaves = np.zeros((num_streams, self.tree.size // num_streams))
+        leaves[:, :filled] = found
+        if not np.isfinite(leaves).all() or leaves.min() < 0:
+            raise ValueError("the file's priorities are not finite non-negative numbers")
+        self.tree.set_all(leaves.reshape(-1))
+
 
 def make_sampler(replay: str, num_slots: int, alpha: float = 0.6, epsilon: float = 1e-6) -> UniformSampler:
     """The sampler a config's `replay` setting names."""
     return PrioritizedSampler(num_slots, alpha, epsilon) if replay == "prioritized" else UniformSampler()
+
+
+def sampler_bytes(replay: str, num_slots: int) -> int:
+    """What `make_sampler(replay, num_slots).nbytes()` will be, without building it: a sum tree
+    holds two float64 nodes per leaf, its leaves `num_slots` rounded up to a power of 2."""
+    return 2 * tree_leaves(num_slots) * 8 if replay == "prioritized" else 0

@@ -75,9 +75,10 @@ def _sampler_us(config: Config, slots: int, rng: np.random.Generator, seconds: f
     sampler.tree.set_all(rng.random(slots) + 0.01)
     batch = config.batch_size
 
+    written = np.full(1, slots)  # one stream, full
+
     def draw_and_update() -> int:
-        total = sampler.tree.total
-        flat = sampler.tree.find((np.arange(batch) + rng.random(batch)) * (total / batch))
+        flat, _ = sampler.draw(written, slots, batch, rng)
         sampler.update(flat, rng.random(batch))
         return 1
 

@@ -309,15 +309,14 @@ class Trainer:
         c, n, replay, agent = self.config, self.counters, self.replay, self.agent
         if n.steps < n.learn_start_steps:
             return
-        prioritized = replay.sampler.prioritized
         if self.heldout is None:
             self.heldout = replay.sample(c.heldout_states).states
         periods = (n.steps - n.learn_start_steps) // c.update_period_steps
         due = n.learn_start_updates + periods * c.period_updates
         while n.updates < due:
-            batch = replay.sample(c.batch_size, beta=priority_beta(c, n.steps) if prioritized else 1.0)
+            batch = replay.sample(c.batch_size, beta=priority_beta(c, n.steps))
             loss, mean_q, priorities = agent.learn(batch)
-            if prioritized:  # the one sync per update that prioritized replay needs
+            if batch.weights is not None:  # a weighting sampler learns priorities: the one sync it needs
                 replay.update_priorities(batch, priorities.cpu().numpy())
             self.loss_sum += loss
             self.q_sum += mean_q
@@ -363,7 +362,7 @@ class Trainer:
                       returns=np.zeros(c.batch_size, np.float32), discounts=np.full(c.batch_size, c.gamma, np.float32),
                       next_states=rng.integers(0, 256, shape, dtype=np.uint8),
                       streams=np.zeros(c.batch_size, np.int64), slots=np.zeros(c.batch_size, np.int64),
-                      weights=np.ones(c.batch_size, np.float32) if self.replay.sampler.prioritized else None)
+                      weights=self.replay.sampler.weights(np.ones(c.batch_size), np.ones(c.batch_size, bool), 1.0))
         observations = rng.integers(0, 256, (k, *shape[1:]), dtype=np.uint8)
         for _ in range(3):  # warm-up: the first passes of each shape build their kernels
             agent.learn(batch)
@@ -440,8 +439,7 @@ class Trainer:
             self.counters = Counters(**state["counters"])
             self.agent.load_state_dict(state["agent"])
             self.replay.rng.bit_generator.state = state["replay_rng"]
-            if self.replay.sampler.prioritized:
-                self.replay.sampler.load_state_dict(state["sampler"])
+            self.replay.sampler.load_state_dict(state.get("sampler", {}))
             torch.set_rng_state(state["torch_rng"])
             random.setstate(as_tuples(state["python_rng"]))
             self.heldout = None if state["heldout"] is None else state["heldout"].numpy()
