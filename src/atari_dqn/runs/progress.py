@@ -162,10 +162,10 @@ def sigint_deferred() -> Iterator[None]:
 
 
 def learning_seconds_per_frame(agent: Any, config: Any, num_envs: int, frame_shape: tuple[int, int], *,
-                               weighted: bool, updates: int = 8) -> float:
+                               weights: np.ndarray | None, updates: int = 8) -> float:
     """What learning adds to each frame once it starts (the updates due, and greedy actions), timed
     on throwaway copies of the networks with a synthetic minibatch: nothing of the run changes.
-    `weighted`: the minibatch carries importance weights (prioritized replay)."""
+    `weights`: the minibatch's importance weights (None for a uniform sampler)."""
     from atari_dqn.learning.replay import Batch
 
     c, k = config, num_envs
@@ -177,7 +177,7 @@ def learning_seconds_per_frame(agent: Any, config: Any, num_envs: int, frame_sha
                   returns=np.zeros(c.batch_size, np.float32), discounts=np.full(c.batch_size, c.gamma, np.float32),
                   next_states=rng.integers(0, 256, shape, dtype=np.uint8),
                   streams=np.zeros(c.batch_size, np.int64), slots=np.zeros(c.batch_size, np.int64),
-                  weights=np.ones(c.batch_size, np.float32) if weighted else None)
+                  weights=weights)
     observations = rng.integers(0, 256, (k, *shape[1:]), dtype=np.uint8)
     for _ in range(3):  # warm-up: the first passes of each shape build their kernels
         agent.learn(batch)

@@ -70,7 +70,7 @@ def start_line(config: Config, device: torch.device, run_dir: Path) -> str:
     from atari_dqn.learning.replay import memory_bytes
 
     gigabytes = memory_bytes(config.replay_capacity_steps, config.num_envs,
-                             prioritized=config.replay == "prioritized") / 1e9
+                             replay=config.replay) / 1e9
     frames = config.run_frames
     rounded = "" if frames == config.total_frames else (
         f" (--frames {config.total_frames:,} rounded up to whole steps of the {config.num_envs} envs together, "

@@ -166,8 +166,7 @@ def restore(self: Trainer, state: dict[str, Any], replay_file: Path | None, sour
         self.counters = Counters(**state["counters"])
         self.agent.load_state_dict(state["agent"])
         self.replay.rng.bit_generator.state = state["replay_rng"]
-        if self.replay.sampler.prioritized:
-            self.replay.sampler.load_state_dict(state["sampler"])
+        self.replay.sampler.load_state_dict(state.get("sampler", {}))
         torch.set_rng_state(state["torch_rng"])
         random.setstate(as_tuples(state["python_rng"]))
         self.heldout = None if state["heldout"] is None else state["heldout"].numpy()

@@ -131,7 +131,7 @@ class Trainer:
             progress = Progress(c.total_frames, self.frames, learn_start_frames=learn_start_frames,
                                 learn_seconds_per_frame=learning_seconds_per_frame(
                                     agent, c, self.num_envs, self.replay.frames.shape[2:],
-                                    weighted=replay.sampler.prioritized)
+                                    weights=replay.sampler.weights(np.ones(c.batch_size), np.ones(c.batch_size, bool), 1.0))
                                 if self.frames < learn_start_frames else None)
         next_log = (n.steps // c.log_period_steps + 1) * c.log_period_steps
         next_eval = self._next_multiple(c.eval_period_frames)
@@ -213,15 +213,14 @@ class Trainer:
         c, n, replay, agent = self.config, self.counters, self.replay, self.agent
         if n.steps < n.learn_start_steps:
             return
-        prioritized = replay.sampler.prioritized
         if self.heldout is None:
             self.heldout = replay.sample(c.heldout_states).states
         periods = (n.steps - n.learn_start_steps) // c.update_period_steps
         due = n.learn_start_updates + periods * c.period_updates
         while n.updates < due:
-            batch = replay.sample(c.batch_size, beta=priority_beta(c, n.steps) if prioritized else 1.0)
+            batch = replay.sample(c.batch_size, beta=priority_beta(c, n.steps))
             loss, mean_q, priorities = agent.learn(batch)
-            if prioritized:  # the one sync per update that prioritized replay needs
+            if batch.weights is not None:  # a weighting sampler learns priorities: the one sync it needs
                 replay.update_priorities(batch, priorities.cpu().numpy())
             self.loss_sum += loss
             self.q_sum += mean_q
