@@ -1,7 +1,7 @@
 """The package's direction: import-linter's contracts in pyproject.toml hold, and they bite.
 
-The layers (cli, api, sweep, views, runs, learning | envs, checks, config, files, errors) each
-import only those below; learning knows nothing of games, runs, views or sweeps; views never reach
+The layers (cli, commands, api, sweep, views, runs, learning | envs, checks, overrides | settings,
+config, presets, files, errors | streams) each import only those below; learning knows nothing of games, runs, views or sweeps; views never reach
 the training loop; nothing imports the command line; no wing and no module of a wing is in an
 import cycle. The second test plants an upward import in a copy of the package and checks that the
 linter names it, so a contract that stopped checking anything would fail here too.

@@ -14,11 +14,10 @@ from atari_dqn.config import (
     config_from_dict,
     load_config,
     make_config,
-    parse_count,
-    parse_overrides,
     save_config,
 )
 from atari_dqn.errors import UserError
+from atari_dqn.overrides import parse_count, parse_overrides
 
 
 def _one_line(error: pytest.ExceptionInfo) -> str:

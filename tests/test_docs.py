@@ -2,7 +2,8 @@
 
 from pathlib import Path
 
-from atari_dqn.config import FIELDS, settings_table
+from atari_dqn.config import FIELDS
+from atari_dqn.settings import settings_table
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -72,7 +72,7 @@ class Session:
     def tool(self, args: list[str], expect_error: str | None = None) -> None:
         if args[0] == "sweep" and expect_error is None:  # hours of training: the command is checked, not run
             from atari_dqn.cli import build_parser
-            from atari_dqn.config import parse_overrides
+            from atari_dqn.overrides import parse_overrides
             from atari_dqn.sweep import driver as sweep
 
             parsed = build_parser().parse_args(args)

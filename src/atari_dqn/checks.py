@@ -41,7 +41,7 @@ def _shown(value: Any) -> str:
 def whole_number(value: Any, name: str | None = None, *, text: bool = False) -> int:
     """An int (numpy's too; not a bool, not a float); from the command line, a count such as 10k or 1e6."""
     if text:
-        from atari_dqn.config import parse_count
+        from atari_dqn.overrides import parse_count
 
         try:
             return parse_count(str(value))

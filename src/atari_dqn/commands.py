@@ -19,7 +19,7 @@ def _device(name: str):
 
 def cmd_train(args: argparse.Namespace) -> int:
     from atari_dqn import api
-    from atari_dqn.config import parse_overrides
+    from atari_dqn.overrides import parse_overrides
 
     if args.resume is not None:
         return _resume(args)
@@ -219,7 +219,7 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    from atari_dqn.config import parse_overrides
+    from atari_dqn.overrides import parse_overrides
     from atari_dqn.sweep import driver as sweep
 
     if args.ray is not None:
@@ -254,7 +254,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def cmd_settings(args: argparse.Namespace) -> int:
-    from atari_dqn.config import PRESETS, settings_listing
+    from atari_dqn.config import PRESETS
+    from atari_dqn.settings import settings_listing
 
     if args.preset not in PRESETS:
         raise UserError(f"unknown agent {args.preset!r}; choose one of {', '.join(PRESETS)}")

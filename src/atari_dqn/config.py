@@ -1,19 +1,18 @@
-"""The run configuration: one typed dataclass, the presets applied to it, and `--set key=value` parsing.
+"""The run configuration: one typed dataclass, the presets applied to it, and its config.json.
 
 Every field that counts something names its unit: `_frames` (emulator frames), `_steps`
 (agent steps: one action, which is `action_repeat_frames` frames) or `_updates` (gradient steps).
 The defaults are the Nature DQN settings (Mnih et al. 2015, Extended Data Table 1); the other
-agents' settings and descriptions are in `atari_dqn.presets`, whose names are re-exported here.
+agents' settings and descriptions are in `atari_dqn.presets`, whose names are re-exported here;
+`--set key=value` parsing is `atari_dqn.overrides`, the settings' listings `atari_dqn.settings`.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import decimal
 import difflib
 import json
 import math
-import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -218,45 +217,6 @@ class Config:
 
 FIELDS: dict[str, dataclasses.Field] = {f.name: f for f in dataclasses.fields(Config)}
 
-_SUFFIXES = {"": 1, "k": 10**3, "m": 10**6, "g": 10**9, "b": 10**9}
-MAX_COUNT = 10**18  # parse_count refuses anything larger: no setting counts that far
-
-
-def parse_count(text: str) -> int:
-    """Parse a count such as `50M`, `1.5m`, `10k`, `1_000_000` or `1e6` into an int."""
-    s = text.strip().lower().replace("_", "").replace(",", "")
-    m = re.fullmatch(r"([+-]?[0-9]*\.?[0-9]+(?:e[0-9]{1,3})?)([kmgb]?)", s)
-    if not m:
-        raise ValueError(f"not a count: {text!r}")
-    value = decimal.Decimal(m.group(1)) * _SUFFIXES[m.group(2)]
-    if abs(value) > MAX_COUNT:
-        raise ValueError(f"too large: {text!r} (at most 1e18)")
-    if value != value.to_integral_value():
-        raise ValueError(f"not a whole number: {text!r}")
-    return int(value)
-
-
-def _parse_value(f: dataclasses.Field, text: str) -> Any:
-    kind = f.type if isinstance(f.type, str) else f.type.__name__
-    try:
-        if kind == "bool":
-            low = text.strip().lower()
-            if low in ("1", "true", "yes", "on"):
-                return True
-            if low in ("0", "false", "no", "off"):
-                return False
-            raise ValueError
-        if kind == "int":
-            return parse_count(text)
-        if kind == "float":
-            return float(text)
-        return text.strip()
-    except ValueError as e:
-        what = "is too large" if str(e).startswith("too large") else \
-            f"is not {dict(int='a whole number', float='a number', bool='true or false').get(kind, 'a valid ' + kind)}"
-        raise UserError(f"--set {f.name}: {text!r} {what}") from None
-
-
 def _check_value(f: dataclasses.Field, value: Any) -> None:
     meta = f.metadata
     kind = f.type if isinstance(f.type, str) else f.type.__name__
@@ -278,26 +238,6 @@ def unknown_key_error(key: str) -> UserError:
     close = difflib.get_close_matches(key, FIELDS, n=3, cutoff=0.5)
     hint = f"did you mean {', '.join(close)}? " if close else ""
     return UserError(f"unknown setting {key!r}; {hint}valid keys: {', '.join(FIELDS)}")
-
-
-# Settings that have a command-line flag of their own; `--set` refuses them so two sources never disagree.
-FLAG_KEYS = {"preset": "--preset", "game": "--game", "seed": "--seed"}
-
-
-def parse_overrides(pairs: list[str]) -> dict[str, Any]:
-    """Turn `["batch_size=64", ...]` into typed values; unknown keys and bad values raise UserError."""
-    out: dict[str, Any] = {}
-    for pair in pairs:
-        key, sep, text = pair.partition("=")
-        key = key.strip()
-        if not sep:
-            raise UserError(f"--set expects key=value, got {pair!r}")
-        if key not in FIELDS:
-            raise unknown_key_error(key)
-        if key in FLAG_KEYS:
-            raise UserError(f"--set {key}: use {FLAG_KEYS[key]} instead")
-        out[key] = _parse_value(FIELDS[key], text)
-    return out
 
 
 def make_config(preset: str = "nature", overrides: dict[str, Any] | None = None) -> Config:
@@ -382,60 +322,3 @@ def load_config(path: Path) -> Config:
     except (OSError, ValueError) as e:
         raise UserError(f"cannot read config {path}: {e}") from None
     return config_from_dict(data)
-
-
-def _format(value: Any) -> str:
-    """A value as `--set` would take it: 50_000_000, 0.00025, true."""
-    if isinstance(value, bool):
-        return str(value).lower()
-    if isinstance(value, int):
-        return f"{value:_}"
-    return str(value)
-
-
-def _allowed(meta: Any) -> str:
-    """A setting's allowed values as the docs write them: ' (a / b)' or ' [lo, hi]' ('' if any)."""
-    if meta.get("choices"):
-        return f" ({' / '.join(meta['choices'])})"
-    if meta.get("min") is not None or meta.get("max") is not None:
-        lo = "-inf" if meta.get("min") is None else _format(meta["min"])
-        hi = "inf" if meta.get("max") is None else _format(meta["max"])
-        return f" [{lo}, {hi}]"
-    return ""
-
-
-def settings_table() -> str:
-    """Every setting as a markdown table, then what each agent changes (docs/settings.md holds both;
-    a test keeps them equal to this)."""
-    lines = ["| setting | nature | meaning |", "| --- | --- | --- |"]
-    for f in dataclasses.fields(Config):
-        meta = f.metadata
-        lines.append(f"| `{f.name}` | `{_format(f.default)}` | {meta['help']}{_allowed(meta)} |")
-    lines += ["", "## What each agent changes", "",
-              "`atari-dqn train --agent NAME` starts from these; `--set` overrides any of them.", "",
-              "| agent | settings that differ from nature | what it is |", "| --- | --- | --- |"]
-    for name, changes in PRESETS.items():
-        listed = ", ".join(f"`{key}={_format(value)}`" for key, value in changes.items()) or "(none)"
-        lines.append(f"| `{name}` | {listed} | {AGENT_SUMMARIES[name]} |")
-    return "\n".join(lines) + "\n"
-
-
-UNITS = {"_frames": "frames", "_steps": "agent steps", "_updates": "updates"}
-
-
-def unit_of(name: str) -> str:
-    """The unit a setting's name ends in: frames, agent steps or updates ('' for the rest)."""
-    return next((unit for suffix, unit in UNITS.items() if name.endswith(suffix)), "")
-
-
-def settings_listing(preset: str = "nature") -> str:
-    """Every setting of `preset` as plain text: name, value (as --set takes it), unit, meaning."""
-    config = make_config(preset)
-    rows = []
-    for f in dataclasses.fields(Config):
-        meta = f.metadata
-        allowed = _allowed(meta)
-        rows.append((f.name, _format(getattr(config, f.name)), unit_of(f.name), meta["help"] + allowed))
-    widths = [max(len(row[i]) for row in rows) for i in range(3)]
-    head = f"settings of the {preset} preset (change any with --set KEY=VALUE; docs/settings.md has them all)\n"
-    return head + "".join(f"{n:<{widths[0]}}  {v:<{widths[1]}}  {u:<{widths[2]}}  {m}\n" for n, v, u, m in rows)
