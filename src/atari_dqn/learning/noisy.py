@@ -1,0 +1,52 @@
+"""Noisy linear layers (Fortunato et al. 2018): factorized Gaussian noise on every weight and bias,
+redrawn by `reset_noise` from a generator the caller owns."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+class NoisyLinear(nn.Module):
+    """y = (mu_w + sigma_w * eps_w) x + mu_b + sigma_b * eps_b, with factorized Gaussian noise
+    eps_w = f(e_out) f(e_in)^T, eps_b = f(e_out), f(x) = sgn(x) sqrt|x| (Fortunato et al. 2018, 3.2).
+
+    mu starts uniform in +-1/sqrt(fan_in), sigma at sigma0/sqrt(fan_in). The noise is held in
+    buffers that are not saved (a model file holds mu and sigma only); with `noise` off the layer
+    is the plain linear layer of its mean weights.
+    """
+
+    def __init__(self, in_features: int, out_features: int, sigma0: float = 0.5) -> None:
+        super().__init__()
+        self.in_features, self.out_features = in_features, out_features
+        bound = 1.0 / math.sqrt(in_features)
+        self.weight_mu = nn.Parameter(torch.empty(out_features, in_features).uniform_(-bound, bound))
+        self.weight_sigma = nn.Parameter(torch.full((out_features, in_features), sigma0 * bound))
+        self.bias_mu = nn.Parameter(torch.empty(out_features).uniform_(-bound, bound))
+        self.bias_sigma = nn.Parameter(torch.full((out_features,), sigma0 * bound))
+        self.register_buffer("noise_in", torch.zeros(in_features), persistent=False)
+        self.register_buffer("noise_out", torch.zeros(out_features), persistent=False)
+        self.noise = True
+
+    @staticmethod
+    def _scaled(noise: torch.Tensor) -> torch.Tensor:
+        return noise.sign() * noise.abs().sqrt()
+
+    @torch.no_grad()
+    def reset_noise(self, generator: torch.Generator | None = None) -> None:
+        """Draw fresh noise: p + q standard normals (factorized), from `generator`."""
+        self.noise_in.copy_(self._scaled(torch.randn(self.in_features, generator=generator,
+                                                     device=self.noise_in.device)))
+        self.noise_out.copy_(self._scaled(torch.randn(self.out_features, generator=generator,
+                                                      device=self.noise_out.device)))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.noise:
+            return F.linear(x, self.weight_mu, self.bias_mu)
+        # x (mu_w + sigma_w * e_out e_in^T)^T = x mu_w^T + ((x * e_in) sigma_w^T) * e_out: the same
+        # product without building the p x q noisy weight (three passes over it) at every forward.
+        noisy = F.linear(x * self.noise_in, self.weight_sigma) * self.noise_out
+        return F.linear(x, self.weight_mu, self.bias_mu + self.bias_sigma * self.noise_out) + noisy
