@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 from atari_dqn.errors import UserError
+from atari_dqn.runs import rundir
 
 
 def _device(name: str):
@@ -134,7 +135,7 @@ def _runs_and_out(args: argparse.Namespace, name: str):
 def cmd_plot(args: argparse.Namespace) -> int:
     from atari_dqn.views.plots import plot_runs
 
-    runs, out = _runs_and_out(args, "plots")
+    runs, out = _runs_and_out(args, rundir.PLOTS_DIR)
     try:
         written = plot_runs(runs, out, warn=lambda message: print(message, file=sys.stderr))
     except OSError as e:
@@ -155,12 +156,13 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     from atari_dqn.views.inspection import RecordingInterrupted, record, write_outputs, write_partial
 
     policy = api.load_policy(args.run, device=_device(args.device), game=args.game)
-    out = args.out or (args.run / "inspect" if args.run.is_dir() else args.run.with_name(f"{args.run.stem}.inspect"))
+    out = args.out or (args.run / rundir.INSPECT_DIR if args.run.is_dir()
+                       else args.run.with_name(f"{args.run.stem}.{rundir.INSPECT_DIR}"))
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise UserError(f"cannot write to {out}: {e.strerror or e}; pass --out DIR in a writable place") from None
-    check_writable(out / "inspect.json", "--out DIR")
+    check_writable(out / rundir.INSPECT_FILE, "--out DIR")
     episodes = args.episodes
     print(f"weights: {policy.source}", flush=True)
     lines = EpisodeLines(episodes)
@@ -209,7 +211,7 @@ def cmd_inspect(args: argparse.Namespace) -> int:
 def cmd_report(args: argparse.Namespace) -> int:
     from atari_dqn.views.report import write_report
 
-    runs, out = _runs_and_out(args, "report")
+    runs, out = _runs_and_out(args, rundir.REPORT_DIR)
     try:
         page = write_report(runs, out, warn=lambda message: print(message, file=sys.stderr))
     except OSError as e:

@@ -35,6 +35,8 @@ SWEEP_DONE_FILE = "sweep-done.json"  # written last by a sweep's task: the run i
 SWEEP_ATTEMPTS_FILE = "sweep-attempts.jsonl"  # one line per attempt a sweep made at the run
 EVAL_GLOB = "eval-*.json"  # every finished evaluation; never a partial one
 PARTIAL_PREFIX = "partial-"
+# What the views write by default: RUN/plots/, RUN/report/ and RUN/inspect/ (with its inspect.json).
+PLOTS_DIR, REPORT_DIR, INSPECT_DIR, INSPECT_FILE = "plots", "report", "inspect", "inspect.json"
 # What a directory may hold and still be a new one: the lock's pid file, and the sweep's record of
 # its attempts (written before the run starts, kept by --force).
 NOT_A_RUN_YET = (LOCK_FILE, SWEEP_ATTEMPTS_FILE)

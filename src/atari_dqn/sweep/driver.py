@@ -37,13 +37,23 @@ from pathlib import Path
 from typing import Any
 
 from atari_dqn.errors import UserError
+from atari_dqn.runs import rundir
+from atari_dqn.runs.rundir import SWEEP_ATTEMPTS_FILE as ATTEMPTS_FILE  # noqa: F401  (re-exported)
 from atari_dqn.runs.rundir import SWEEP_DONE_FILE as DONE_FILE
 
 # the sweep's names, re-exported: the command line and the tests use them from here
-from atari_dqn.sweep.plan import (
+from atari_dqn.sweep.plan import (  # noqa: F401
+    ATARI5,
+    SPEC_FILE,
     RunSpec,
+    load_spec,
+    parse_seeds,
+    plan,
+    run_name,
+    save_spec,
+    suite_games,
 )
-from atari_dqn.sweep.task import Transport, _one_line, run_one
+from atari_dqn.sweep.task import Transport, _last_logged_frames, _one_line, run_one  # noqa: F401
 
 TASK_RETRIES = 3  # times Ray reruns a run whose worker process or node was lost
 
@@ -219,7 +229,8 @@ def run_sweep(specs: list[RunSpec], out: Path, *, ray_address: str | None = None
         from atari_dqn.runs.rundata import load_run
         from atari_dqn.views.report import write_report
 
-        page = write_report([load_run(p) for p in finished], out / "report", warn=lambda m: log(f"report: {m}"))
+        page = write_report([load_run(p) for p in finished], out / rundir.REPORT_DIR,
+                            warn=lambda m: log(f"report: {m}"))
     return SweepResult(done, failed, stopped, skipped, page, time.monotonic() - start)
 
 

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from atari_dqn.errors import UserError
+from atari_dqn.runs import rundir
 from atari_dqn.runs.rundir import SWEEP_ATTEMPTS_FILE as ATTEMPTS_FILE
 from atari_dqn.runs.rundir import SWEEP_DONE_FILE as DONE_FILE
 from atari_dqn.sweep.plan import RunSpec
@@ -26,7 +27,7 @@ from atari_dqn.sweep.plan import RunSpec
 # ----------------------------------------------------------------- one run, inside a Ray task
 def _last_row(run_dir: Path) -> dict[str, str] | None:
     """train.csv's last complete row, or None before the first."""
-    path = run_dir / "train.csv"
+    path = rundir.log_path(run_dir, "train")
     try:
         with open(path, "rb") as f:
             header = f.readline().decode().strip().split(",")

@@ -38,6 +38,7 @@ from atari_dqn.envs.games import display_name
 from atari_dqn.errors import UserError
 from atari_dqn.files import atomic_write, write_text
 from atari_dqn.runs.policy import Policy
+from atari_dqn.runs.rundir import INSPECT_FILE, PARTIAL_PREFIX
 from atari_dqn.views.recording import Recording, RecordingInterrupted, record
 from atari_dqn.views.saliency import perturbation_saliency
 
@@ -73,7 +74,7 @@ def write_outputs(rec: Recording, policy: Policy, out: Path, *, video: bool = Tr
     summary = {"game": rec.game, "protocol": rec.protocol, "epsilon": rec.epsilon, "episodes": len(rec.scores),
                "scores": rec.scores, "steps": len(rec.q), "action_names": rec.action_names,
                "weights": {"path": str(policy.source), "frames": policy.frames, "updates": policy.updates}}
-    path = out / "inspect.json"
+    path = out / INSPECT_FILE
     write_text(path, json.dumps(summary, indent=2) + "\n")
     return written + [path]
 
@@ -87,7 +88,7 @@ def write_partial(rec: Recording, policy: Policy, out: Path, episodes: int) -> l
                "episodes_requested": episodes, "episodes": len(rec.scores), "scores": rec.scores,
                "steps": len(rec.q), "action_names": rec.action_names,
                "weights": {"path": str(policy.source), "frames": policy.frames, "updates": policy.updates}}
-    path = out / "partial-inspect.json"
+    path = out / (PARTIAL_PREFIX + INSPECT_FILE)
     write_text(path, json.dumps(summary, indent=2) + "\n")
     return [steps, path]
 

@@ -26,6 +26,7 @@ from atari_dqn.config import AGENT_SUMMARIES, PRESETS, make_config
 from atari_dqn.envs.games import display_name
 from atari_dqn.envs.scores import human_normalized, reference_scores
 from atari_dqn.files import write_text
+from atari_dqn.runs import rundir
 from atari_dqn.runs.rundata import RunData
 from atari_dqn.views.plots import plot_runs
 from atari_dqn.views.statistics import BOOTSTRAP_REPS, iqm, median_of_game_means, stratified_bootstrap_ci
@@ -97,13 +98,13 @@ def summarize(run: RunData, warn=print) -> RunSummary:
     cut short, or an interrupted evaluation's) is left out, named in `damaged` and through `warn`;
     `partial-eval-*.json` (what an interrupted `eval` keeps) is never read."""
     frames = int(np.nanmax(run.train["frames"])) if len(run.train["frames"]) else 0
-    summary = run.path / "summary.json"
+    summary = run.path / rundir.SUMMARY_FILE
     try:
         frames = max(frames, int(json.loads(summary.read_text())["frames"]))
     except (OSError, ValueError, KeyError, TypeError):
         pass
     candidates, damaged = [], []
-    for path in sorted(run.path.glob("eval-*.json")):
+    for path in sorted(run.path.glob(rundir.EVAL_GLOB)):
         data, problem = read_evaluation(path)
         if data is None:
             damaged.append((path, problem))
@@ -238,7 +239,7 @@ def _evaluation(summary: RunSummary) -> str:
 
 
 def _inspect_views(run: RunData, out: Path, slug: str) -> str:
-    source = run.path / "inspect"
+    source = run.path / rundir.INSPECT_DIR
     present = [name for name in INSPECT_FILES if (source / name).is_file()]
     if not present:
         return (f"<p>Not inspected yet: <code>atari-dqn inspect {html.escape(str(run.path))}</code> records the "
@@ -247,7 +248,7 @@ def _inspect_views(run: RunData, out: Path, slug: str) -> str:
     target.mkdir(exist_ok=True)
     parts = []
     try:
-        seen = json.loads((source / "inspect.json").read_text())
+        seen = json.loads((source / rundir.INSPECT_FILE).read_text())
         weights, trained = seen["weights"], seen["weights"].get("frames")
         parts.append(f"<p class=note>Inspected: {seen['episodes']} episode(s), scores "
                      f"{', '.join(f'{x:g}' for x in seen['scores'])}, {seen['protocol']} protocol, ε = "
