@@ -48,7 +48,10 @@ def rows(path):
 def test_dqn_solves_catch(tmp_path, cpu, precision):
     """DQN must reach at least 90% of the best possible return on the built-in pixel game, in fp32
     and in the bf16 that `precision=auto` picks on CPUs with native bfloat16."""
-    config = catch_config(precision=precision)
+    # bf16 keeps the budget it was seen to pass at on AMX machines (6,000 steps, target every 500):
+    # the shorter fp32 budget was measured on a CPU without native bf16, where bf16 cannot be run in time
+    budget = {} if precision == "fp32" else dict(steps=6_000, target_update_period_steps=500)
+    config = catch_config(precision=precision, **budget)
     trainer = Trainer(config, tmp_path, cpu, progress=False, tensorboard=False)
     trainer.run()
     result = evaluate(trainer.agent.online, config, episodes=20, epsilon=0.0, seed=123)
