@@ -1,0 +1,125 @@
+"""MinAtar's five games (Young & Tian 2019) behind the vector interface the Atari env exposes.
+
+MinAtar is an optional extra under the GPL (`pip install atari-dqn[minatar]`): it is imported here,
+never copied, and atari-dqn itself does not include it. A game's state is a 10x10 grid of n boolean
+channels (4 to 10, by game); the observation is that state as uint8, (K, n, 10, 10), one state per
+step and no frame stack (the paper's input).
+
+The published setting is the default: all 6 actions, MinAtar's own sticky actions (0.1) and
+difficulty ramping, no time limit of ours (Freeway ends itself after 2,500 frames). K games step
+together in this process (MinAtar is pure numpy).
+
+Episodes are reproducible from their seed and actions, as `restore_episodes` needs for exact
+resume: each reset reseeds that env's generator (which draws both the game's randomness and the
+sticky-action coin) and sets the sticky "last action" back to 0, as a new MinAtar environment starts.
+MinAtar's own `reset` keeps the last action of the previous episode; docs/deviations.md says so.
+Resets and autoreset follow ale-py's vector env, as `toy.CatchVectorEnv` does: `reset(seed, mask)`;
+after a step that ended env k, the next `step` ignores its action and starts a new episode.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from atari_dqn.errors import UserError
+
+GAMES = ("asterix", "breakout", "freeway", "seaquest", "space_invaders")
+INSTALL = "pip install 'atari-dqn[minatar]'"  # the GPL extra
+
+
+def _minatar():
+    try:
+        import minatar
+    except ImportError:
+        raise UserError(f"MinAtar games need the minatar package (GPL-3.0, not part of atari-dqn): {INSTALL}") \
+            from None
+    return minatar
+
+
+class MinAtarVectorEnv:
+    """K independent games of one MinAtar game, observed as (K, channels, 10, 10) uint8 states."""
+
+    def __init__(self, game: str, num_envs: int, *, sticky_action_prob: float = 0.1,
+                 difficulty_ramping: bool = True, minimal_actions: bool = False) -> None:
+        if game not in GAMES:
+            raise UserError(f"unknown MinAtar game {game!r}; choose one of {', '.join(GAMES)}")
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be at least 1, got {num_envs}")
+        minatar = _minatar()
+        self.game = game
+        self.num_envs = num_envs
+        self._envs = [minatar.Environment(game, sticky_action_prob=sticky_action_prob,
+                                          difficulty_ramping=difficulty_ramping) for _ in range(num_envs)]
+        self.channels: int = self._envs[0].state_shape()[2]
+        self.frame_shape: tuple[int, int] = tuple(self._envs[0].state_shape()[:2])
+        # the actions the agent chooses among, as MinAtar's action indices (0-5)
+        self.action_set = np.asarray(self._envs[0].minimal_action_set() if minimal_actions else range(6))
+        self.num_actions: int = len(self.action_set)
+        self.needs_reset = np.zeros(num_envs, dtype=bool)
+        self._obs = np.zeros((num_envs, self.channels, *self.frame_shape), dtype=np.uint8)
+        self._seeds = np.zeros(num_envs, dtype=np.int64)
+        self._started = False
+        self._pending: np.ndarray | None = None
+
+    def _start(self, k: int, seed: int) -> None:
+        env = self._envs[k]
+        self._seeds[k] = seed
+        env.seed(int(seed))
+        env.last_action = 0  # as a new environment starts: the episode depends on its seed and actions only
+        env.reset()
+        self._obs[k] = self._state(k)
+        self.needs_reset[k] = False
+
+    def _state(self, k: int) -> np.ndarray:
+        return np.moveaxis(self._envs[k].state(), -1, 0).astype(np.uint8)
+
+    def reset(self, seed: int | np.ndarray, mask: np.ndarray | None = None
+              ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """Start a new episode in every env, or only in those of the boolean `mask`. `seed` is an int
+        (env k then plays seed * 1,000,003 + k) or one seed per env being reset."""
+        envs = np.arange(self.num_envs) if mask is None else np.flatnonzero(mask)
+        if mask is not None and not self._started:
+            raise RuntimeError("a partial reset needs a full reset first")
+        seeds = [int(seed) * 1_000_003 + int(k) for k in envs] if np.isscalar(seed) else \
+            [int(s) for s in np.asarray(seed)]
+        if len(seeds) != len(envs):
+            raise ValueError(f"expected {len(envs)} seeds, got {len(seeds)}")
+        for k, env_seed in zip(envs, seeds):
+            self._start(int(k), env_seed % 2**32)
+        self._started = True
+        return self._obs.copy(), {"lives": np.ones(self.num_envs, dtype=np.int32)}
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                                  dict[str, np.ndarray]]:
+        """Advance every env one step; returns (obs, reward, terminated, truncated, info)."""
+        if not self._started:
+            raise RuntimeError("call reset(seed) before step()")
+        actions = np.asarray(actions)
+        if actions.shape != (self.num_envs,) or not np.issubdtype(actions.dtype, np.integer) \
+                or actions.min() < 0 or actions.max() >= self.num_actions:
+            raise ValueError(f"actions must be {self.num_envs} integers in [0, {self.num_actions}), got {actions}")
+        reward = np.zeros(self.num_envs, dtype=np.float32)
+        terminated = np.zeros(self.num_envs, dtype=bool)
+        for k in range(self.num_envs):
+            if self.needs_reset[k]:  # autoreset: this step starts the next episode, from the next seed
+                self._seeds[k] += 1
+                self._start(k, self._seeds[k] % 2**32)
+                continue
+            r, done = self._envs[k].act(int(self.action_set[actions[k]]))
+            reward[k], terminated[k] = r, done
+            self._obs[k] = self._state(k)
+            self.needs_reset[k] = done
+        return (self._obs.copy(), reward, terminated, np.zeros(self.num_envs, dtype=bool),
+                {"lives": np.ones(self.num_envs, dtype=np.int32)})
+
+    def send(self, actions: np.ndarray) -> None:
+        self._pending = np.asarray(actions).copy()
+
+    def recv(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+        if self._pending is None:
+            raise RuntimeError("recv() without send()")
+        actions, self._pending = self._pending, None
+        return self.step(actions)
+
+    def close(self) -> None:
+        self._envs = []
