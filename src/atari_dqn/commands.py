@@ -8,14 +8,9 @@ import json
 import sys
 from pathlib import Path
 
+from atari_dqn.checks import device
 from atari_dqn.errors import UserError
 from atari_dqn.runs import rundir
-
-
-def _device(name: str):
-    from atari_dqn.checks import device
-
-    return device(name)
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -34,9 +29,9 @@ def cmd_train(args: argparse.Namespace) -> int:
             raise UserError(f"{flag} {value:,} and --set {key}={overrides[key]:,} disagree; give one of them")
         overrides[key] = value
     config = api.make_config("nature" if args.preset is None else args.preset, **overrides)
-    device = _device(args.device)
+    where = device(args.device)  # checked before the run directory is touched
     run_dir = args.run_dir or api.default_run_dir(config)
-    return _done(api.train(config, run_dir, device=device, force=args.force, progress=not args.no_progress,
+    return _done(api.train(config, run_dir, device=where, force=args.force, progress=not args.no_progress,
                            log=lambda line: print(line, flush=True)))
 
 
@@ -49,7 +44,7 @@ def _resume(args: argparse.Namespace) -> int:
     if given:
         raise UserError(f"--resume continues a run with its own settings; drop {', '.join(given)} "
                         f"(only --frames, --device and --no-progress may be given)")
-    return _done(api.resume(args.resume, total_frames=args.frames, device=_device(args.device),
+    return _done(api.resume(args.resume, total_frames=args.frames, device=device(args.device),
                             progress=not args.no_progress))
 
 
@@ -67,16 +62,14 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from atari_dqn.envs.games import display_name
     from atari_dqn.envs.scores import DER_PUBLISHED, atari100k_reference, comparison_lines, human_normalized
     from atari_dqn.files import check_writable
-    from atari_dqn.runs.evaluate import EvalInterrupted, evaluate_run
+    from atari_dqn.runs.evaluate import EvalInterrupted, eval_settings, evaluate_run
     from atari_dqn.runs.progress import EpisodeLines
     from atari_dqn.runs.rundir import eval_path
 
     path: Path = args.run
-    policy = api.load_policy(path, device=_device(args.device), game=args.game)
+    policy = api.load_policy(path, device=device(args.device), game=args.game)
     config = policy.config
-    episodes = args.episodes or config.eval_episodes
-    epsilon = config.eval_epsilon if args.epsilon is None else args.epsilon
-    protocol = args.protocol or config.protocol
+    episodes, epsilon, protocol = eval_settings(config, args.episodes, args.epsilon, args.protocol)
     out_path = args.out or eval_path(path, protocol, epsilon, episodes, args.seed)
     check_writable(out_path)  # before the first line: a result that cannot be written is all it says
     trained = ", ".join(f"{v:,} {unit}" for v, unit in ((policy.frames, "frames"), (policy.updates, "updates"))
@@ -155,7 +148,7 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     from atari_dqn.runs.progress import EpisodeLines
     from atari_dqn.views.inspection import RecordingInterrupted, record, write_outputs, write_partial
 
-    policy = api.load_policy(args.run, device=_device(args.device), game=args.game)
+    policy = api.load_policy(args.run, device=device(args.device), game=args.game)
     out = args.out or (args.run / rundir.INSPECT_DIR if args.run.is_dir()
                        else args.run.with_name(f"{args.run.stem}.{rundir.INSPECT_DIR}"))
     try:
@@ -238,11 +231,11 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         if bool(args.games) == bool(args.suite):
             raise UserError("give the games with either --games or --suite")
         games = sweep.suite_games(args.suite) if args.suite else [g for g in args.games.split(",") if g.strip()]
-        device = args.device or ("cuda" if args.gpus_per_run > 0 else "cpu")
+        run_device = args.device or ("cuda" if args.gpus_per_run > 0 else "cpu")
         out = args.out
         specs = sweep.plan(out, games, [a.strip() for a in args.agents.split(",") if a.strip()],
                            sweep.parse_seeds(args.seeds), frames=args.frames,
-                           overrides=parse_overrides(args.overrides), device=device, suite=args.suite)
+                           overrides=parse_overrides(args.overrides), device=run_device, suite=args.suite)
         sweep.save_spec(out, specs)
     print(f"sweep of {len(specs)} run{'s' if len(specs) != 1 else ''} into {out}", flush=True)
     result = sweep.run_sweep(specs, out, ray_address=args.ray, cpus_per_run=args.cpus_per_run,
@@ -279,7 +272,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from atari_dqn.envs.games import normalize_game
     from atari_dqn.runs.bench import format_report, run_bench
 
-    report = run_bench(normalize_game(args.game), device=_device(args.device), num_envs=args.envs,
+    report = run_bench(normalize_game(args.game), device=device(args.device), num_envs=args.envs,
                        seconds=args.seconds, preset=args.preset,
                        log=lambda line: print(line, file=sys.stderr, flush=True))  # stdout: the report alone
     print(json.dumps(report, indent=2) if args.json else format_report(report))

@@ -190,6 +190,13 @@ def periodic_evaluation(network: QNetwork, config: Config, steps: int, device: t
             "min": min(result.scores), "max": max(result.scores)}
 
 
+def eval_settings(config: Config, episodes: int | None, epsilon: float | None, protocol: str | None
+                  ) -> tuple[int, float, str]:
+    """(episodes, epsilon, protocol) of an evaluation: those given, else the preset's."""
+    return (episodes or config.eval_episodes, config.eval_epsilon if epsilon is None else epsilon,
+            protocol or config.protocol)
+
+
 class EvalInterrupted(Exception):
     """Ctrl-C during `evaluate_run`: `finished` episodes had ended; their partial result is in
     `partial` (None when none had, or when it could not be written: `error` says why)."""
@@ -216,9 +223,7 @@ def evaluate_run(path: Path, policy: Policy, *, episodes: int | None = None, eps
     from atari_dqn.runs.rundir import eval_path, partial_path
 
     config = policy.config
-    episodes = episodes or config.eval_episodes
-    epsilon = config.eval_epsilon if epsilon is None else epsilon
-    protocol = protocol or config.protocol
+    episodes, epsilon, protocol = eval_settings(config, episodes, epsilon, protocol)
     out = out or eval_path(path, protocol, epsilon, episodes, seed)
     check_writable(out)
     weights = {"path": str(policy.source), "frames": policy.frames, "updates": policy.updates, "note": policy.note}
