@@ -18,9 +18,28 @@ from pathlib import Path
 from typing import Any
 
 from atari_dqn.errors import UserError
-from atari_dqn.presets import AGENT_SUMMARIES, PRESETS, REPORT_TITLE  # noqa: F401  (re-exported)
+from atari_dqn.presets import AGENT_SUMMARIES, MINATAR_AGENTS, PRESETS, REPORT_TITLE  # noqa: F401  (re-exported)
 
 MAX_FRAMES = 10**12  # a bound on training lengths: 5,000 times the paper's 200M frames
+
+# MinAtar's games (Young & Tian 2019): the channels of each one's 10x10 state. Game ids are
+# "minatar/<game>"; envs/minatar.py plays them and checks this table against the package.
+MINATAR_PREFIX = "minatar/"
+MINATAR_CHANNELS = {"asterix": 4, "breakout": 4, "freeway": 7, "seaquest": 10, "space_invaders": 6}
+MINATAR_TORSOS = ("minatar", "minatar-same")
+
+
+def is_minatar(game: str) -> bool:
+    """Whether `game` (a normalized game id) is one of MinAtar's, e.g. 'minatar/breakout'."""
+    return game.startswith(MINATAR_PREFIX)
+
+
+def frame_shape(game: str) -> tuple[int, ...]:
+    """One frame as the env gives it and the replay memory stores it: (84, 84) for Atari (and the
+    toy game), (channels, 10, 10) for a MinAtar game."""
+    if is_minatar(game):
+        return (MINATAR_CHANNELS[game[len(MINATAR_PREFIX):]], 10, 10)
+    return (84, 84)
 
 
 def _f(default: Any, help: str, *, min: float | None = None, max: float | None = None,
@@ -38,9 +57,9 @@ class Config:
     """All settings of a run. Defaults are Nature DQN; see `PRESETS` for the others."""
 
     # What to play, and under which rules.
-    game: str = _f("demon_attack", "the game: its ALE ROM id; any spelling is taken (DemonAttack, demon_attack, ALE/DemonAttack-v5; 'atari-dqn games' lists them)")
-    protocol: str = _f("nature", "training/evaluation protocol (see envs.PROTOCOLS)",
-                       choices=("nature", "sticky", "atari100k"))
+    game: str = _f("demon_attack", "the game: its ALE ROM id or minatar/<game>; any spelling is taken (DemonAttack, demon_attack, ALE/DemonAttack-v5, MinAtar/Breakout; 'atari-dqn games' lists them)")
+    protocol: str = _f("nature", "training/evaluation protocol (see envs.PROTOCOLS; minatar for MinAtar's games)",
+                       choices=("nature", "sticky", "atari100k", "minatar"))
     preset: str = _f("nature", "the agent (preset) these settings started from: --agent picks it",
                      choices=tuple(PRESETS))
     seed: int = _f(0, "seed of every random number generator of the run", min=0, max=2**31 - 1)
@@ -53,8 +72,16 @@ class Config:
     history_frames: int = _f(4, "frames stacked into one state", min=1, max=16)
     noop_max_steps: int = _f(30, "at most this many no-op actions at the start of an episode", min=0, max=1000)
     fire_reset: bool = _f(False, "press FIRE at every reset in games that have it (the paper's agent pressed it itself)")
-    max_episode_frames: int = _f(108_000, "training episodes are truncated (not terminated) after this many frames", min=1)
+    max_episode_frames: int = _f(108_000, "training episodes are truncated (not terminated) after this many frames "
+                                 "(0: no limit, MinAtar's published setting)", min=0)
     clip_rewards: bool = _f(True, "clip rewards to [-1, 1] for learning (scores are always raw)")
+
+    # MinAtar's own environment settings (Young & Tian 2019; the defaults are the published ones).
+    minatar_sticky_action_prob: float = _f(0.1, "MinAtar: probability that the previous action repeats (its own "
+                                           "sticky actions)", min=0.0, max=1.0)
+    minatar_difficulty_ramping: bool = _f(True, "MinAtar: the games speed up as they go on")
+    minatar_minimal_actions: bool = _f(False, "MinAtar: only the game's own actions (its -v1) instead of all 6 (-v0, "
+                                       "the published setting)")
 
     # Replay memory.
     replay_capacity_steps: int = _f(1_000_000, "replay memory size in transitions (one per agent step)", min=1)
@@ -75,12 +102,19 @@ class Config:
     rmsprop_squared_gradient_momentum: float = _f(0.95, "RMSProp decay of the mean squared gradient", min=0.0, max=1.0)
     rmsprop_min_squared_gradient: float = _f(0.01, "added to the variance estimate under the square root", min=0.0, max=1.0)
     rmsprop_centered: bool = _f(True, "subtract the squared mean gradient (DeepMind's RMSProp) or not (plain RMSProp)")
+    rmsprop_epsilon_outside: bool = _f(False, "add rmsprop_min_squared_gradient after the square root, as "
+                                       "torch.optim.RMSprop does (Young & Tian's MinAtar DQN), not under it (DeepMind's)")
     adam_epsilon: float = _f(0.01 / 32, "Adam's epsilon (added to the root of the squared-gradient average)",
                              min=0.0, max=1.0)
-    torso: str = _f("nature", "the convolutions: Nature's three (3,136 features) or the data-efficient two of "
-                    "van Hasselt et al. 2019 (5x5 stride 5, 576 features)", choices=("nature", "data-efficient"))
-    hidden_units: int = _f(512, "units of the head's hidden layer (of each stream, dueling)", min=1, max=65_536)
+    torso: str = _f("nature", "the convolutions: Nature's three (3,136 features), the data-efficient two of "
+                    "van Hasselt et al. 2019 (5x5 stride 5, 576 features), or MinAtar's one of 16 3x3 filters, "
+                    "unpadded (minatar: 1,024 features) or padded (minatar-same: 1,600)",
+                    choices=("nature", "data-efficient", *MINATAR_TORSOS))
+    hidden_units: int = _f(512, "units of the head's hidden layer (of each stream, dueling); 0: none, the output "
+                           "layer reads the torso (Revisiting Rainbow's MinAtar networks)", min=0, max=65_536)
     max_grad_norm: float = _f(0.0, "clip the gradient to this global L2 norm before each step (0: no clipping)", min=0.0)
+    td_loss: str = _f("huber", "the loss of one-Q heads (distribution none): Huber (Nature) or the squared error "
+                      "(Dopamine's DQN, as Revisiting Rainbow runs it)", choices=("huber", "mse"))
     loss_reduction: str = _f("sum", "the minibatch's loss: summed (DeepMind's DQN code) or averaged (the Adam "
                              "agents' papers, whose Adam epsilon assumes it)", choices=("sum", "mean"))
 
@@ -180,10 +214,38 @@ class Config:
                             "layer's bias carries noise of its own)")
         if not self.c51_v_min < self.c51_v_max:
             raise UserError(f"c51_v_min ({self.c51_v_min}) must be below c51_v_max ({self.c51_v_max})")
+        if self.td_loss != "huber" and self.distribution != "none":
+            raise UserError(f"td_loss={self.td_loss} is the loss of one-Q heads; distribution={self.distribution} "
+                            f"has its own")
+        self._check_game_family()
         need = min_slots_per_stream(self.history_frames, self.n_step)
         if self.replay_capacity_steps // self.num_envs < need:
             raise UserError(f"replay_capacity_steps ({self.replay_capacity_steps:,}) is too small for "
                             f"{self.num_envs} env streams: each needs at least {need} slots")
+
+    def _check_game_family(self) -> None:
+        """A MinAtar game wants a MinAtar agent (10x10 states, no frame stack) and an Atari game an Atari one."""
+        minatar_agent = self.protocol == "minatar" or self.torso in MINATAR_TORSOS
+        if is_minatar(self.game):
+            if not minatar_agent:
+                raise UserError(f"{self.game} is a MinAtar game, and agent {self.preset!r} is built for Atari's 84x84 "
+                                f"frames (torso {self.torso}); train it with a MinAtar agent: "
+                                f"{', '.join(MINATAR_AGENTS)}")
+            for key, wanted in (("protocol", "minatar"), ("history_frames", 1), ("action_repeat_frames", 1)):
+                if getattr(self, key) != wanted:
+                    raise UserError(f"{key}={getattr(self, key)!r}: a MinAtar game is played with {key}={wanted!r}")
+            if self.torso not in MINATAR_TORSOS:
+                raise UserError(f"torso {self.torso} reads 84x84 frames; a MinAtar game's 10x10 states need "
+                                f"{' or '.join(MINATAR_TORSOS)}")
+        elif minatar_agent:
+            raise UserError(f"{self.game} is not a MinAtar game, and agent {self.preset!r} (protocol {self.protocol}, "
+                            f"torso {self.torso}) is built for MinAtar's 10x10 states; give --game MinAtar/Breakout "
+                            f"(or another: atari-dqn games), or an Atari agent")
+
+    @property
+    def frame_shape(self) -> tuple[int, ...]:
+        """One frame of this run's game: (84, 84) for Atari, (channels, 10, 10) for MinAtar."""
+        return frame_shape(self.game)
 
     def warnings(self) -> list[str]:
         """Combinations that run but are probably not what was meant, one line each."""

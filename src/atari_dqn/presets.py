@@ -91,6 +91,54 @@ PRESETS: dict[str, dict[str, Any]] = {
             "epsilon_end": 0.0, "eval_epsilon": 0.0, "eval_episodes": 100, "checkpoint_period_frames": 100_000},
 }
 
+
+# MinAtar (Young & Tian 2019): a frame is an agent step (no action repeat), no frame stack, no
+# no-op starts, no time limit of ours; MinAtar's own sticky actions (0.1) and ramping.
+_MINATAR = {"game": "minatar/breakout", "protocol": "minatar", "action_repeat_frames": 1, "history_frames": 1,
+            "noop_max_steps": 0, "max_episode_frames": 0, "num_envs": 1, "precision": "fp32",
+            "replay_capacity_steps": 100_000, "checkpoint_period_frames": 250_000, "eval_period_frames": 500_000}
+# Obando-Ceron & Castro 2021 ("Revisiting Rainbow"), as Dopamine's MinAtar configs run it: 10M
+# frames, 1,000 random steps first, an update every 4 steps, the target every 1,000 steps, Dopamine's
+# epsilon (0.01 after 250K steps, eval 0.001), one padded conv into the output layer; C51's
+# support +-100 and Dopamine's prioritized replay (alpha 0.5, fixed beta 0.5) for the switches.
+_REVISITING = {**_MINATAR, "total_frames": 10_000_000, "replay_start_steps": 1_000, "update_period_steps": 4,
+               "target_update_period_steps": 1_000, "epsilon_end": 0.01,
+               "epsilon_decay_after_replay_start_steps": 250_000, "eval_epsilon": 0.001, "torso": "minatar-same",
+               "hidden_units": 0, "c51_atoms": 51, "c51_v_min": -100.0, "c51_v_max": 100.0,
+               "priority_alpha": 0.5, "priority_beta_start": 0.5, "priority_beta_end": 0.5}
+MINATAR_PRESETS: dict[str, dict[str, Any]] = {
+    # Young & Tian 2019's DQN: conv 16 3x3 (unpadded) -> 128 -> actions; torch's centered RMSProp
+    # (lr 2.5e-4, decay 0.95, epsilon 0.01 outside the root); Huber loss averaged over 32; replay
+    # 100K from 5K frames; an update every frame; target every 1,000 updates; epsilon 1 -> 0.1
+    # over 100K frames; 5M frames.
+    "minatar-dqn": {**_MINATAR, "total_frames": 5_000_000, "replay_start_steps": 5_000, "update_period_steps": 1,
+                    "target_update_period_steps": 1_000, "learning_rate": 0.00025,
+                    "rmsprop_gradient_momentum": 0.95, "rmsprop_squared_gradient_momentum": 0.95,
+                    "rmsprop_min_squared_gradient": 0.01, "rmsprop_epsilon_outside": True,
+                    "loss_reduction": "mean", "torso": "minatar", "hidden_units": 128, "epsilon_end": 0.1,
+                    "epsilon_decay_after_replay_start_steps": 100_000, "eval_epsilon": 0.01},
+    # Revisiting Rainbow's DQN: Adam lr 2.5e-4 (epsilon 3.125e-4), the squared TD error; each
+    # Rainbow component is one --set on it (double, dueling, replay=prioritized, n_step=3,
+    # noisy with epsilon 0, distribution=c51).
+    "revisiting-dqn": {**_REVISITING, **_ADAM(0.00025, 3.125e-4), "td_loss": "mse"},
+    # Revisiting Rainbow's Rainbow: all six components, Adam lr 1e-4; noisy layers explore
+    # (epsilon 0, as Dopamine's full Rainbow with noisy layers).
+    "revisiting-rainbow": {**_REVISITING, **_ADAM(0.0001, 3.125e-4), "double": True, "dueling": True,
+                           "replay": "prioritized", "n_step": 3, "noisy": True, "noisy_sigma0": 0.5,
+                           "distribution": "c51", "epsilon_start": 0.0, "epsilon_end": 0.0, "eval_epsilon": 0.0},
+    # Revisiting Rainbow's QR-DQN and IQN, Adam lr 1e-4, with Dopamine's agents' 3-step returns
+    # (and, for QR-DQN, its prioritized replay): QR-DQN 200 quantiles, kappa 1; IQN N = N' = K = 32,
+    # 64 cosines, kappa 1.
+    "revisiting-qrdqn": {**_REVISITING, **_ADAM(0.0001, 3.125e-4), "distribution": "qr", "qr_quantiles": 200,
+                         "quantile_kappa": 1.0, "n_step": 3, "replay": "prioritized"},
+    "revisiting-iqn": {**_REVISITING, **_ADAM(0.0001, 3.125e-4), "distribution": "iqn", "n_step": 3,
+                       "iqn_tau_samples": 32,
+                       "iqn_target_tau_samples": 32, "iqn_acting_tau_samples": 32, "iqn_embedding_dim": 64,
+                       "quantile_kappa": 1.0},
+}
+PRESETS.update(MINATAR_PRESETS)
+MINATAR_AGENTS = tuple(MINATAR_PRESETS)
+
 # One line per agent for `atari-dqn agents`: its paper and what differs from `nature`.
 AGENT_SUMMARIES: dict[str, str] = {
     "nature": "Mnih et al. 2015, Nature DQN as published (the defaults)",
@@ -115,4 +163,12 @@ AGENT_SUMMARIES: dict[str, str] = {
                         "over 1M frames, sticky actions",
     "der": "van Hasselt et al. 2019, Data-Efficient Rainbow for Atari 100k: one update per agent step, 20-step "
            "returns, a small network, 400K frames, 100 greedy evaluation episodes",
+    "minatar-dqn": "MinAtar: Young & Tian 2019's DQN (conv 16 3x3 -> 128, torch's centered RMSProp, an update "
+                   "every frame, 5M frames)",
+    "revisiting-dqn": "MinAtar: Obando-Ceron & Castro 2021's DQN (one padded conv into the output, Adam, squared "
+                      "loss, 10M frames); each Rainbow component is a --set on it",
+    "revisiting-rainbow": "MinAtar: Obando-Ceron & Castro 2021's Rainbow (double, dueling, prioritized, 3-step, "
+                          "noisy, C51 on +-100), Adam lr 1e-4",
+    "revisiting-qrdqn": "MinAtar: Obando-Ceron & Castro 2021's QR-DQN (200 quantiles, 3-step, prioritized), Adam lr 1e-4",
+    "revisiting-iqn": "MinAtar: Obando-Ceron & Castro 2021's IQN (N = N' = K = 32, 3-step), Adam lr 1e-4",
 }

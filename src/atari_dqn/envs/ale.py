@@ -26,7 +26,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from atari_dqn.config import Config
+from atari_dqn.config import MINATAR_PREFIX, Config, is_minatar
+from atari_dqn.errors import UserError
 
 
 @dataclass(frozen=True)
@@ -56,6 +57,11 @@ PROTOCOLS: dict[str, EvalProtocol] = {
         "atari100k", 0.0, True, 108_000,
         "Kaiser et al. 2019, as Dopamine's atari_100k runs it: deterministic emulator, up to 30 no-ops, a lost "
         "life is a terminal for learning, episodes capped at 108,000 frames (30 minutes)"),
+    "minatar": EvalProtocol(
+        "minatar", 0.1, False, 100_000,
+        "Young & Tian 2019, MinAtar's games as published: its own sticky actions 0.1 "
+        "(minatar_sticky_action_prob), difficulty ramping, all 6 actions, a frame per agent step, no "
+        "time limit in training; evaluation episodes capped at 100,000 frames"),
 }
 
 
@@ -149,12 +155,17 @@ class ScreenTwin:
         self._env.close()
 
 
-def action_names(game: str) -> list[str]:
-    """ALE's names of the game's minimal action set, in the order the agent's outputs use."""
+def action_names(game: str, minatar_minimal_actions: bool = False) -> list[str]:
+    """ALE's names of the game's minimal action set, in the order the agent's outputs use (MinAtar:
+    all six, or its minimal set)."""
     if game == "catch":
         from atari_dqn.envs.toy import ACTION_NAMES
 
         return list(ACTION_NAMES)
+    if is_minatar(game):
+        from atari_dqn.envs.minatar import action_names as minatar_action_names
+
+        return minatar_action_names(game, minatar_minimal_actions)
     import ale_py
     from ale_py import roms
 
@@ -181,6 +192,18 @@ def make_env(config: Config, num_envs: int, *, evaluation: bool = False, protoco
              ) -> VectorEnv:
     """The env a run trains on (or evaluates on, with the protocol's episode cap)."""
     proto = PROTOCOLS[protocol or config.protocol]
+    if is_minatar(config.game):
+        from atari_dqn.envs.minatar import MinAtarVectorEnv
+
+        if proto.name != "minatar":
+            raise UserError(f"{config.game} is played under the minatar protocol, not {proto.name}")
+        cap_frames = proto.eval_max_episode_frames if evaluation else config.max_episode_frames
+        return MinAtarVectorEnv(config.game[len(MINATAR_PREFIX):], num_envs,
+                                sticky_action_prob=config.minatar_sticky_action_prob,
+                                difficulty_ramping=config.minatar_difficulty_ramping,
+                                minimal_actions=config.minatar_minimal_actions, max_episode_steps=cap_frames)
+    if proto.name == "minatar":
+        raise UserError(f"the minatar protocol is for MinAtar's games, not {config.game}")
     if config.game == "catch":
         from atari_dqn.envs.toy import CatchVectorEnv
 

@@ -1,4 +1,5 @@
-"""Atari game names: the ROM ids that ale-py ships, and the spellings users type for them."""
+"""Game names: the ROM ids that ale-py ships, MinAtar's five games ('minatar/breakout'), the
+built-in toy game, and the spellings users type for them."""
 
 from __future__ import annotations
 
@@ -8,11 +9,13 @@ from functools import cache
 
 from ale_py import roms
 
+from atari_dqn.config import MINATAR_CHANNELS, MINATAR_PREFIX, is_minatar
 from atari_dqn.errors import UserError
 
 _PREFIX = re.compile(r"^ale/", re.IGNORECASE)
 _VERSION = re.compile(r"-v\d+$", re.IGNORECASE)
 _VARIANTS = ("noframeskip", "deterministic")
+_MINATAR = re.compile(r"^\s*minatar\s*[/:_\- ]?\s*(?P<game>.*?)\s*$", re.IGNORECASE)
 TOY_GAME = "catch"  # the built-in pixel game of toy.py, for tests and quick checks
 
 
@@ -36,11 +39,38 @@ def all_games() -> list[str]:
     return list(_rom_ids())
 
 
-def normalize_game(name: str) -> str:
-    """The ROM id for any common spelling of a game ('ALE/DemonAttack-v5', 'demonattack', ...).
+def minatar_games() -> list[str]:
+    """MinAtar's five game ids, e.g. 'minatar/space_invaders'."""
+    return [MINATAR_PREFIX + name for name in MINATAR_CHANNELS]
 
-    Raises UserError, with the closest ROM ids, for a name that matches none.
+
+def _normalize_minatar(name: str, typed: str) -> str:
+    """The id of MinAtar game `name` ('Breakout-v0', 'space_invaders', ...), typed as `typed`."""
+    version = _VERSION.search(name)
+    if version and version.group(0).lower() == "-v1":
+        raise UserError(f"{typed!r} is MinAtar's minimal action set: give MinAtar/{name[:version.start()]} with "
+                        f"--set minatar_minimal_actions=true")
+    if version and version.group(0).lower() != "-v0":
+        raise UserError(f"{typed!r}: MinAtar's games are -v0 (all 6 actions) or -v1 (the minimal set)")
+    key = _key(_VERSION.sub("", name))
+    keys = {_key(game): game for game in MINATAR_CHANNELS}
+    if key in keys:
+        return MINATAR_PREFIX + keys[key]
+    closest = [f"MinAtar/{display_name(MINATAR_PREFIX + keys[k]).split('-', 1)[1]}"
+               for k in difflib.get_close_matches(key, keys, n=3, cutoff=0.4)]
+    hint = f"closest: {', '.join(closest)}" if closest else f"MinAtar has {', '.join(MINATAR_CHANNELS)}"
+    raise UserError(f"unknown MinAtar game {typed!r}; {hint} (run 'atari-dqn games' for the full list)")
+
+
+def normalize_game(name: str) -> str:
+    """The game id for any common spelling of a game ('ALE/DemonAttack-v5', 'demonattack',
+    'MinAtar/Breakout-v0', 'minatar:breakout', ...): an ALE ROM id or 'minatar/<game>'.
+
+    Raises UserError, with the closest names, for a name that matches none.
     """
+    minatar = _MINATAR.match(name)
+    if minatar:
+        return _normalize_minatar(minatar.group("game"), name)
     key = _key(_VERSION.sub("", _PREFIX.sub("", name.strip())))
     for variant in _VARIANTS:
         key = key.removesuffix(variant)
@@ -74,5 +104,8 @@ def _respell(typed: str, rom_id: str) -> str:
 
 
 def display_name(rom_id: str) -> str:
-    """The CamelCase name that gymnasium ids and score tables use: 'demon_attack' -> 'DemonAttack'."""
+    """The CamelCase name that gymnasium ids and score tables use: 'demon_attack' -> 'DemonAttack';
+    'minatar/space_invaders' -> 'MinAtar-SpaceInvaders' (a name for files as well)."""
+    if is_minatar(rom_id):
+        return "MinAtar-" + rom_id[len(MINATAR_PREFIX):].title().replace("_", "")
     return rom_id.title().replace("_", "")

@@ -2,11 +2,13 @@
 
 MinAtar is an optional extra under the GPL (`pip install atari-dqn[minatar]`): it is imported here,
 never copied, and atari-dqn itself does not include it. A game's state is a 10x10 grid of n boolean
-channels (4 to 10, by game); the observation is that state as uint8, (K, n, 10, 10), one state per
-step and no frame stack (the paper's input).
+channels (4 to 10, by game); the observation is that state as uint8 0/1, (K, 1, n, 10, 10): one
+state per step, no frame stack (the paper's input), with the history axis of the Atari interface
+(length 1) so that the loops and the replay memory treat both alike.
 
 The published setting is the default: all 6 actions, MinAtar's own sticky actions (0.1) and
-difficulty ramping, no time limit of ours (Freeway ends itself after 2,500 frames). K games step
+difficulty ramping, no time limit of ours (Freeway ends itself after 2,500 frames) unless
+`max_episode_steps` sets one (evaluation's cap: the episode is then truncated). K games step
 together in this process (MinAtar is pure numpy).
 
 Episodes are reproducible from their seed and actions, as `restore_episodes` needs for exact
@@ -21,9 +23,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from atari_dqn.config import MINATAR_CHANNELS
 from atari_dqn.errors import UserError
 
-GAMES = ("asterix", "breakout", "freeway", "seaquest", "space_invaders")
+GAMES = tuple(MINATAR_CHANNELS)
 INSTALL = "pip install 'atari-dqn[minatar]'"  # the GPL extra
 
 
@@ -40,7 +43,8 @@ class MinAtarVectorEnv:
     """K independent games of one MinAtar game, observed as (K, channels, 10, 10) uint8 states."""
 
     def __init__(self, game: str, num_envs: int, *, sticky_action_prob: float = 0.1,
-                 difficulty_ramping: bool = True, minimal_actions: bool = False) -> None:
+                 difficulty_ramping: bool = True, minimal_actions: bool = False,
+                 max_episode_steps: int = 0) -> None:
         if game not in GAMES:
             raise UserError(f"unknown MinAtar game {game!r}; choose one of {', '.join(GAMES)}")
         if num_envs < 1:
@@ -51,13 +55,18 @@ class MinAtarVectorEnv:
         self._envs = [minatar.Environment(game, sticky_action_prob=sticky_action_prob,
                                           difficulty_ramping=difficulty_ramping) for _ in range(num_envs)]
         self.channels: int = self._envs[0].state_shape()[2]
-        self.frame_shape: tuple[int, int] = tuple(self._envs[0].state_shape()[:2])
+        if self.channels != MINATAR_CHANNELS[game]:
+            raise UserError(f"this minatar package gives {game} {self.channels} channels, not the "
+                            f"{MINATAR_CHANNELS[game]} of minatar 1.0.15 that atari-dqn is built for")
+        self.frame_shape: tuple[int, ...] = (self.channels, *self._envs[0].state_shape()[:2])
+        self.max_episode_steps = max_episode_steps
         # the actions the agent chooses among, as MinAtar's action indices (0-5)
         self.action_set = np.asarray(self._envs[0].minimal_action_set() if minimal_actions else range(6))
         self.num_actions: int = len(self.action_set)
         self.needs_reset = np.zeros(num_envs, dtype=bool)
-        self._obs = np.zeros((num_envs, self.channels, *self.frame_shape), dtype=np.uint8)
+        self._obs = np.zeros((num_envs, 1, *self.frame_shape), dtype=np.uint8)
         self._seeds = np.zeros(num_envs, dtype=np.int64)
+        self._lengths = np.zeros(num_envs, dtype=np.int64)
         self._started = False
         self._pending: np.ndarray | None = None
 
@@ -67,11 +76,12 @@ class MinAtarVectorEnv:
         env.seed(int(seed))
         env.last_action = 0  # as a new environment starts: the episode depends on its seed and actions only
         env.reset()
-        self._obs[k] = self._state(k)
+        self._obs[k, 0] = self._state(k)
         self.needs_reset[k] = False
+        self._lengths[k] = 0
 
     def _state(self, k: int) -> np.ndarray:
-        return np.moveaxis(self._envs[k].state(), -1, 0).astype(np.uint8)
+        return np.moveaxis(self._envs[k].state(), -1, 0)
 
     def reset(self, seed: int | np.ndarray, mask: np.ndarray | None = None
               ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
@@ -100,17 +110,19 @@ class MinAtarVectorEnv:
             raise ValueError(f"actions must be {self.num_envs} integers in [0, {self.num_actions}), got {actions}")
         reward = np.zeros(self.num_envs, dtype=np.float32)
         terminated = np.zeros(self.num_envs, dtype=bool)
+        truncated = np.zeros(self.num_envs, dtype=bool)
         for k in range(self.num_envs):
             if self.needs_reset[k]:  # autoreset: this step starts the next episode, from the next seed
                 self._seeds[k] += 1
                 self._start(k, self._seeds[k] % 2**32)
                 continue
             r, done = self._envs[k].act(int(self.action_set[actions[k]]))
+            self._lengths[k] += 1
             reward[k], terminated[k] = r, done
-            self._obs[k] = self._state(k)
-            self.needs_reset[k] = done
-        return (self._obs.copy(), reward, terminated, np.zeros(self.num_envs, dtype=bool),
-                {"lives": np.ones(self.num_envs, dtype=np.int32)})
+            truncated[k] = not done and 0 < self.max_episode_steps <= self._lengths[k]
+            self._obs[k, 0] = self._state(k)
+            self.needs_reset[k] = done or truncated[k]
+        return (self._obs.copy(), reward, terminated, truncated, {"lives": np.ones(self.num_envs, dtype=np.int32)})
 
     def send(self, actions: np.ndarray) -> None:
         self._pending = np.asarray(actions).copy()
@@ -123,3 +135,16 @@ class MinAtarVectorEnv:
 
     def close(self) -> None:
         self._envs = []
+
+
+# MinAtar's action indices 0-5, in its own order ('n', 'l', 'u', 'r', 'd', 'f'), named as ALE's are
+ACTION_NAMES = ("NOOP", "LEFT", "UP", "RIGHT", "DOWN", "FIRE")
+
+
+def action_names(game: str, minimal_actions: bool = False) -> list[str]:
+    """The names of the agent's actions on MinAtar `game` ('minatar/breakout' or 'breakout'), in
+    the order of its outputs: all six, or the game's minimal set."""
+    name = game.split("/", 1)[-1]
+    if not minimal_actions:
+        return list(ACTION_NAMES)
+    return [ACTION_NAMES[i] for i in _minatar().Environment(name).minimal_action_set()]

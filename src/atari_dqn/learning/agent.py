@@ -36,7 +36,7 @@ import torch.nn.functional as F
 
 from atari_dqn.config import Config
 from atari_dqn.learning.networks import QNetwork, build_network
-from atari_dqn.learning.optimizers import IMPLEMENTATION_KEYS, check_state, make_optimizer
+from atari_dqn.learning.optimizers import ADDED_GROUP_KEYS, IMPLEMENTATION_KEYS, check_state, make_optimizer
 from atari_dqn.learning.replay import Batch
 from atari_dqn.learning.staging import MinibatchStage
 from atari_dqn.learning.values import ValueHead
@@ -238,6 +238,9 @@ class Agent:
             # how torch runs the step (fused, foreach) is this version's choice, not the checkpoint's:
             # an older run's unfused Adam resumes fused, with the same numbers
             group.update({key: ours[key] for key in IMPLEMENTATION_KEYS if key in ours})
+            for key, older in ADDED_GROUP_KEYS.items():  # a checkpoint written before the setting existed
+                if key in ours:
+                    group.setdefault(key, older)
             if {key: group.get(key) for key in ours} != ours:
                 raise ValueError("the optimizer settings in the checkpoint differ from the run's config")
         check_state(self.optimizer)

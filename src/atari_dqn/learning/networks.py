@@ -49,31 +49,38 @@ HIDDEN_UNITS = 512
 
 
 class ConvTorso(nn.Module):
-    """Convolutions with a ReLU after each, flattened: uint8 frames (B, history, 84, 84) in [0, 255]
-    to features (B, out_features)."""
+    """Convolutions with a ReLU after each, flattened: uint8 observations (B, history, *frame) to
+    features (B, out_features). An Atari frame is (84, 84) in [0, 255], scaled to [0, 1]; a MinAtar
+    frame is (channels, 10, 10) of 0/1, read as it is. The history and channel axes are one."""
 
     def __init__(self, layers: list[tuple[int, int, int]], history_frames: int = 4,
-                 frame_shape: tuple[int, int] = (84, 84)) -> None:
+                 frame_shape: tuple[int, ...] = (84, 84), *, padding: int = 0, scale: float = 1 / 255) -> None:
         super().__init__()
         modules: list[nn.Module] = []
-        channels = history_frames
+        channels = history_frames * (frame_shape[0] if len(frame_shape) == 3 else 1)
+        self.input_shape = (channels, *frame_shape[-2:])
+        self.scale = scale
         for out_channels, kernel, stride in layers:
-            modules += [nn.Conv2d(channels, out_channels, kernel_size=kernel, stride=stride), nn.ReLU()]
+            modules += [nn.Conv2d(channels, out_channels, kernel_size=kernel, stride=stride, padding=padding),
+                        nn.ReLU()]
             channels = out_channels
         self.convs = nn.Sequential(*modules, nn.Flatten())
         self.memory_format = torch.contiguous_format  # channels_last: set by QNetwork with the weights'
         with torch.no_grad():
-            self.out_features = self.convs(torch.zeros(1, history_frames, *frame_shape)).shape[1]
+            self.out_features = self.convs(torch.zeros(1, *self.input_shape)).shape[1]
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
+        if frames.dim() != 4:  # (B, history, channels, H, W): history and channels as one axis
+            frames = frames.reshape(len(frames), *self.input_shape)
         # one copy into float32 in the weights' layout, then scaled in place
-        return self.convs(frames.to(torch.float32, memory_format=self.memory_format).div_(255.0))
+        x = frames.to(torch.float32, memory_format=self.memory_format)
+        return self.convs(x if self.scale == 1 else x.mul_(self.scale))
 
 
 class NatureTorso(ConvTorso):
     """conv 32x8x8 s4, conv 64x4x4 s2, conv 64x3x3 s1 (Mnih et al. 2015): 3,136 features from 84x84."""
 
-    def __init__(self, history_frames: int = 4, frame_shape: tuple[int, int] = (84, 84)) -> None:
+    def __init__(self, history_frames: int = 4, frame_shape: tuple[int, ...] = (84, 84)) -> None:
         super().__init__([(32, 8, 4), (64, 4, 2), (64, 3, 1)], history_frames, frame_shape)
 
 
@@ -81,11 +88,26 @@ class DataEfficientTorso(ConvTorso):
     """conv 32x5x5 s5, conv 64x5x5 s5: 576 features from 84x84 (van Hasselt et al. 2019, the network
     that Kaixhin/Rainbow's `data-efficient` architecture builds for DER)."""
 
-    def __init__(self, history_frames: int = 4, frame_shape: tuple[int, int] = (84, 84)) -> None:
+    def __init__(self, history_frames: int = 4, frame_shape: tuple[int, ...] = (84, 84)) -> None:
         super().__init__([(32, 5, 5), (64, 5, 5)], history_frames, frame_shape)
 
 
-TORSOS = {"nature": NatureTorso, "data-efficient": DataEfficientTorso}
+class MinAtarTorso(ConvTorso):
+    """conv 16x3x3 s1 unpadded on MinAtar's (channels, 10, 10) states: 1,024 features (Young & Tian 2019)."""
+
+    def __init__(self, history_frames: int = 1, frame_shape: tuple[int, ...] = (4, 10, 10)) -> None:
+        super().__init__([(16, 3, 1)], history_frames, frame_shape, scale=1.0)
+
+
+class MinAtarSameTorso(ConvTorso):
+    """conv 16x3x3 s1 with SAME padding: 1,600 features (Dopamine's MinAtar networks, Revisiting Rainbow)."""
+
+    def __init__(self, history_frames: int = 1, frame_shape: tuple[int, ...] = (4, 10, 10)) -> None:
+        super().__init__([(16, 3, 1)], history_frames, frame_shape, padding=1, scale=1.0)
+
+
+TORSOS = {"nature": NatureTorso, "data-efficient": DataEfficientTorso, "minatar": MinAtarTorso,
+          "minatar-same": MinAtarSameTorso}
 
 
 def _linear(in_features: int, out_features: int, noisy_sigma0: float | None) -> nn.Module:
@@ -93,8 +115,14 @@ def _linear(in_features: int, out_features: int, noisy_sigma0: float | None) -> 
         NoisyLinear(in_features, out_features, noisy_sigma0)
 
 
+def _hidden_layer(in_features: int, units: int, noisy_sigma0: float | None) -> nn.Module:
+    """fc `units` + ReLU, or nothing at all (0 units: the next layer reads the features themselves)."""
+    return nn.Sequential(_linear(in_features, units, noisy_sigma0), nn.ReLU()) if units else nn.Identity()
+
+
 class PlainHead(nn.Module):
     """fc 512 + ReLU (`hidden`), then a linear layer to M values per action (`values`: B, A * M).
+    With `hidden_units` 0 there is no hidden layer: the output layer reads the torso's features.
 
     With `shared_bias` the output layer has no bias of its own; `out_bias` (M numbers, one for
     each output, drawn like a bias: uniform in +-1/sqrt(hidden units)) is added to every action's.
@@ -103,7 +131,8 @@ class PlainHead(nn.Module):
     def __init__(self, in_features: int, num_actions: int, noisy_sigma0: float | None = None,
                  outputs_per_action: int = 1, hidden_units: int = HIDDEN_UNITS, *, shared_bias: bool = False) -> None:
         super().__init__()
-        self.hidden_layer = nn.Sequential(_linear(in_features, hidden_units, noisy_sigma0), nn.ReLU())
+        self.hidden_layer = _hidden_layer(in_features, hidden_units, noisy_sigma0)
+        hidden_units = hidden_units or in_features
         self.outputs_per_action = outputs_per_action
         self.out_bias: nn.Parameter | None = None
         if shared_bias:
@@ -140,9 +169,10 @@ class DuelingHead(nn.Module):
     def __init__(self, in_features: int, num_actions: int, noisy_sigma0: float | None = None,
                  outputs_per_action: int = 1, hidden_units: int = HIDDEN_UNITS, *, shared_bias: bool = False) -> None:
         super().__init__()
+        self.value_hidden = _hidden_layer(in_features, hidden_units, noisy_sigma0)
+        self.advantage_hidden = _hidden_layer(in_features, hidden_units, noisy_sigma0)
+        hidden_units = hidden_units or in_features
         self.num_actions, self.outputs_per_action, self.units = num_actions, outputs_per_action, hidden_units
-        self.value_hidden = nn.Sequential(_linear(in_features, hidden_units, noisy_sigma0), nn.ReLU())
-        self.advantage_hidden = nn.Sequential(_linear(in_features, hidden_units, noisy_sigma0), nn.ReLU())
         self.value_out = _linear(hidden_units, outputs_per_action, noisy_sigma0)
         if shared_bias:
             if noisy_sigma0 is not None:
@@ -298,7 +328,7 @@ def build_network(config: Any, num_actions: int, device: torch.device | str = "c
     """The network a run of `config` trains, plays and exports: the only place one is built."""
     device = torch.device(device)
     bf16 = use_bf16(config.precision, device)
-    network = QNetwork(num_actions, config.history_frames, bf16=bf16,
+    network = QNetwork(num_actions, config.history_frames, config.frame_shape, bf16=bf16,
                        dueling=config.dueling, noisy_sigma0=config.noisy_sigma0 if config.noisy else None,
                        value=make_value(config), torso=config.torso, hidden_units=config.hidden_units,
                        channels_last=bf16 or device.type == "cpu", shared_action_bias=config.shared_action_bias)

@@ -7,7 +7,9 @@
 `torch.optim.RMSprop(centered=True)` adds its epsilon outside the square root instead, which
 with c = 0.01 gives steps up to 10x larger, so it is not the paper's optimizer. The variance
 estimate g2 - g^2 is clamped at 0: with unequal momenta (or rounding) it can dip below.
-With `centered=False` the rule is w <- w - lr * grad / sqrt(g2 + c), plain RMSProp.
+With `centered=False` the rule is w <- w - lr * grad / sqrt(g2 + c), plain RMSProp. With
+`epsilon_outside` the constant is added after the root, w <- w - lr * grad / (sqrt(g2 - g^2) + c):
+torch.optim.RMSprop's rule (its `alpha` is both momenta here), which Young & Tian's MinAtar DQN used.
 
 On the CPU the step is one fused pass over each parameter (`_rmsprop_kernel`, compiled by numba:
 0.9 ms for the Nature network's 1.7M weights, against 5.7 ms for the eight foreach passes it
@@ -31,7 +33,7 @@ def _rmsprop_kernel():
 
     @numba.njit(fastmath={"contract"}, error_model="numpy", boundscheck=False, nogil=True, cache=True)
     def rmsprop(weight, grad, mean_grad, mean_square, lr, gradient_weight, square_momentum, square_weight,
-                min_square, centered):
+                min_square, centered, outside):
         # the same operations, in the same order, as the foreach path below (FMA contraction aside);
         # every scalar comes in the arrays' dtype, so float32 stays float32
         zero = weight.dtype.type(0.0)
@@ -42,7 +44,10 @@ def _rmsprop_kernel():
             mean_grad[i] = mean
             mean_square[i] = square
             variance = max(square - mean * mean, zero) if centered else square
-            weight[i] -= lr * g / np.sqrt(variance + min_square)
+            if outside:
+                weight[i] -= lr * g / (np.sqrt(variance) + min_square)
+            else:
+                weight[i] -= lr * g / np.sqrt(variance + min_square)
 
     return rmsprop
 
@@ -72,11 +77,13 @@ class DeepMindRMSprop(torch.optim.Optimizer):
 
     def __init__(self, params: Iterable[torch.nn.Parameter], lr: float = 0.00025,
                  gradient_momentum: float = 0.95, squared_gradient_momentum: float = 0.95,
-                 min_squared_gradient: float = 0.01, centered: bool = True, fused: bool | None = None) -> None:
+                 min_squared_gradient: float = 0.01, centered: bool = True, fused: bool | None = None,
+                 epsilon_outside: bool = False) -> None:
         """`fused`: None or True, the fused CPU kernel wherever it applies; False, always the foreach ops."""
         defaults = dict(lr=lr, gradient_momentum=gradient_momentum,
                         squared_gradient_momentum=squared_gradient_momentum,
-                        min_squared_gradient=min_squared_gradient, centered=centered, fused=fused)
+                        min_squared_gradient=min_squared_gradient, centered=centered, fused=fused,
+                        epsilon_outside=epsilon_outside)
         super().__init__(params, defaults)
 
     @torch.no_grad()
@@ -101,13 +108,17 @@ class DeepMindRMSprop(torch.optim.Optimizer):
             torch._foreach_lerp_(means, grads, 1.0 - group["gradient_momentum"])
             torch._foreach_mul_(squares, group["squared_gradient_momentum"])
             torch._foreach_addcmul_(squares, grads, grads, value=1.0 - group["squared_gradient_momentum"])
+            outside = group.get("epsilon_outside", False)
             if group["centered"]:
                 denom = torch._foreach_addcmul(squares, means, means, value=-1.0)
                 torch._foreach_clamp_min_(denom, 0.0)
-                torch._foreach_add_(denom, group["min_squared_gradient"])
             else:
-                denom = torch._foreach_add(squares, group["min_squared_gradient"])
+                denom = [square.clone() for square in squares]
+            if not outside:
+                torch._foreach_add_(denom, group["min_squared_gradient"])
             torch._foreach_sqrt_(denom)
+            if outside:
+                torch._foreach_add_(denom, group["min_squared_gradient"])
             torch._foreach_addcdiv_(params, grads, denom, value=-group["lr"])
         return None
 
@@ -123,7 +134,7 @@ class DeepMindRMSprop(torch.optim.Optimizer):
                    scalar(group["lr"]), scalar(1.0 - group["gradient_momentum"]),
                    scalar(group["squared_gradient_momentum"]), scalar(1.0 - group["squared_gradient_momentum"]),
                    scalar(group["min_squared_gradient"]),
-                   bool(group["centered"]))
+                   bool(group["centered"]), bool(group.get("epsilon_outside", False)))
 
 
 # What each optimizer keeps per parameter once it has updated it: tensors shaped like the
@@ -134,6 +145,9 @@ _SCALAR_STATE = frozenset({"step"})
 # Settings of an optimizer's param group that choose how torch computes the step, not what it
 # computes: a checkpoint's values for them give way to the running version's.
 IMPLEMENTATION_KEYS = ("fused", "foreach", "capturable", "differentiable")
+# Settings added to a param group after checkpoints were first written, with the value those
+# older checkpoints' optimizers had.
+ADDED_GROUP_KEYS = {"epsilon_outside": False}
 
 
 def make_optimizer(params: Iterable[torch.nn.Parameter], config) -> torch.optim.Optimizer:
@@ -148,7 +162,7 @@ def make_optimizer(params: Iterable[torch.nn.Parameter], config) -> torch.optim.
     return DeepMindRMSprop(params, lr=config.learning_rate, gradient_momentum=config.rmsprop_gradient_momentum,
                            squared_gradient_momentum=config.rmsprop_squared_gradient_momentum,
                            min_squared_gradient=config.rmsprop_min_squared_gradient,
-                           centered=config.rmsprop_centered)
+                           centered=config.rmsprop_centered, epsilon_outside=config.rmsprop_epsilon_outside)
 
 
 def check_state(optimizer: torch.optim.Optimizer) -> None:

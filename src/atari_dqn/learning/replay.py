@@ -1,4 +1,8 @@
-"""The replay memory: each 84x84 frame stored once, stacks rebuilt when sampled.
+"""The replay memory: each frame stored once, stacks rebuilt when sampled.
+
+A frame is what the env gives per step: an 84x84 Atari screen, or a MinAtar state of n 10x10
+channels (uint8 0/1: n * 100 bytes, 400 for Breakout, kept as bytes, not bits, so a minibatch is
+one gather with no unpacking; MinAtar has no frame stack, history 1).
 
 One circular buffer per environment stream (K streams, `capacity // K` slots each). A slot
 holds one frame and, once the agent has acted from it, the transition that left it: the action,
@@ -36,17 +40,17 @@ _SLOT_ARRAYS = ("actions", "rewards", "terminal", "valid", "final")
 class Batch:
     """A sampled minibatch, as numpy arrays (the agent moves them to its device)."""
 
-    states: np.ndarray  # (B, history, H, W) uint8
+    states: np.ndarray  # (B, history, *frame) uint8
     actions: np.ndarray  # (B,) int64
     returns: np.ndarray  # (B,) float32: sum_{k<n} gamma^k r_{t+k}, cut at a terminal
     discounts: np.ndarray  # (B,) float32: gamma^n, gamma^k at a truncation, 0 after a terminal
-    next_states: np.ndarray  # (B, history, H, W) uint8
+    next_states: np.ndarray  # (B, history, *frame) uint8
     streams: np.ndarray  # (B,) int64, where each sample lies (for its new priority)
     slots: np.ndarray  # (B,) int64
     weights: np.ndarray | None = None  # (B,) float32 importance weights; None: all 1 (uniform sampling)
 
 
-def memory_bytes(capacity_steps: int, num_streams: int, frame_shape: tuple[int, int] = (84, 84), *,
+def memory_bytes(capacity_steps: int, num_streams: int, frame_shape: tuple[int, ...] = (84, 84), *,
                  replay: str = "uniform") -> int:
     """What a `ReplayMemory(capacity_steps, num_streams, frame_shape)` holds in RAM once filled:
     per slot one frame, the action (1 byte), the reward (4) and three flags (1 each), and what the
@@ -58,7 +62,7 @@ def memory_bytes(capacity_steps: int, num_streams: int, frame_shape: tuple[int, 
 class ReplayMemory:
     """Frame-once circular replay memory over K environment streams."""
 
-    def __init__(self, capacity_steps: int, num_streams: int, frame_shape: tuple[int, int] = (84, 84),
+    def __init__(self, capacity_steps: int, num_streams: int, frame_shape: tuple[int, ...] = (84, 84),
                  history: int = 4, gamma: float = 0.99, n_step: int = 1, seed: int = 0,
                  sampler: UniformSampler | None = None) -> None:
         self.slots_per_stream = capacity_steps // num_streams
@@ -288,7 +292,8 @@ def _read_npy(zf: zipfile.ZipFile, name: str, shape: tuple[int, ...] | None, dty
 def make_replay(config: Config, num_streams: int) -> ReplayMemory:
     """The run's replay memory: frame-once storage, n-step returns, and the sampler the config names."""
     slots = config.replay_capacity_steps // num_streams * num_streams
-    return ReplayMemory(config.replay_capacity_steps, num_streams, history=config.history_frames, gamma=config.gamma,
+    return ReplayMemory(config.replay_capacity_steps, num_streams, config.frame_shape, history=config.history_frames,
+                        gamma=config.gamma,
                         n_step=config.n_step, seed=config.seed,
                         sampler=make_sampler(config.replay, slots, config.priority_alpha, config.priority_epsilon))
 
@@ -311,11 +316,11 @@ HEADROOM_BYTES = 2**30  # the networks, the envs and Python itself, beside the r
 def check_memory(config: Config) -> None:
     """Refuse a replay memory this machine cannot hold: numpy reserves it lazily, so without this
     a run would start and be killed hours later, when the memory fills up."""
-    need = memory_bytes(config.replay_capacity_steps, config.num_envs, replay=config.replay)
+    need = memory_bytes(config.replay_capacity_steps, config.num_envs, config.frame_shape, replay=config.replay)
     available = available_memory_bytes()
     if available is None or need + HEADROOM_BYTES <= available:
         return
-    per_transition = memory_bytes(10**6, 1) / 10**6
+    per_transition = memory_bytes(10**6, 1, config.frame_shape) / 10**6
     fits = int(max(0, available - HEADROOM_BYTES) * 0.9 / per_transition) // 10_000 * 10_000
     fix = (f"--set replay_capacity_steps={fits:_} fits (the paper's is 1_000_000)" if fits >= 10_000
            else "this machine cannot hold a useful replay memory")

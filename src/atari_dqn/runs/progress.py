@@ -161,7 +161,7 @@ def sigint_deferred() -> Iterator[None]:
             previous(*pending[0])
 
 
-def learning_seconds_per_frame(agent: Any, config: Any, num_envs: int, frame_shape: tuple[int, int], *,
+def learning_seconds_per_frame(agent: Any, config: Any, num_envs: int, frame_shape: tuple[int, ...], *,
                                weights: np.ndarray | None, updates: int = 8) -> float:
     """What learning adds to each frame once it starts (the updates due, and greedy actions), timed
     on throwaway copies of the networks with a synthetic minibatch: nothing of the run changes.

@@ -69,7 +69,7 @@ def start_line(config: Config, device: torch.device, run_dir: Path) -> str:
     from atari_dqn.envs.games import display_name
     from atari_dqn.learning.replay import memory_bytes
 
-    gigabytes = memory_bytes(config.replay_capacity_steps, config.num_envs,
+    gigabytes = memory_bytes(config.replay_capacity_steps, config.num_envs, config.frame_shape,
                              replay=config.replay) / 1e9
     frames = config.run_frames
     rounded = "" if frames == config.total_frames else (

@@ -34,8 +34,18 @@ class Counters:
 
 def episode_steps_cap(config: Config) -> int:
     """The most agent steps a training episode can take (its frame cap, plus the reset's step and one
-    to spare): the width of the action log that replays the current episodes on resume."""
-    return config.max_episode_frames // config.action_repeat_frames + 2
+    to spare; with no cap, the whole run): the widest action log that replays the current episodes
+    on resume."""
+    frames = config.max_episode_frames or config.run_frames
+    return frames // config.action_repeat_frames + 2
+
+
+ACTION_LOG_STEPS = 27_002  # the action log's first width (an Atari episode's cap); it doubles as needed
+
+
+def action_log_width(config: Config) -> int:
+    """The action log's width when a run starts: the episode cap, or less when it is long (the log grows)."""
+    return min(episode_steps_cap(config), ACTION_LOG_STEPS)
 
 
 def as_tuples(value: Any) -> Any:
@@ -95,7 +105,7 @@ def check_state(state: Any, config: Config, source: Path | None, num_actions: in
             fail(f"agent.{name} is not a mapping of tensors")
     if weights_only:
         return
-    k, frame = config.num_envs, (config.history_frames, 84, 84)
+    k, frame = config.num_envs, (config.history_frames, *config.frame_shape)
     if state["heldout"] is not None:
         tensor(state["heldout"], "heldout", "u8", (config.heldout_states, *frame))
     episodes = state["episodes"]
@@ -184,8 +194,7 @@ def restore(self: Trainer, state: dict[str, Any], replay_file: Path | None, sour
     except (KeyError, TypeError, ValueError, RuntimeError, AttributeError, OverflowError, IndexError) as e:
         first = str(e).strip().splitlines()[0] if str(e).strip() else ""
         raise UserError(f"{where}the checkpoint does not fit this run ({type(e).__name__}: {first})") from None
-    steps_cap = episode_steps_cap(self.config)
-    self.action_log = np.zeros((self.num_envs, max(steps_cap, actions.shape[1])), dtype=np.uint8)
+    self.action_log = np.zeros((self.num_envs, max(action_log_width(self.config), actions.shape[1])), dtype=np.uint8)
     self.action_log[:, :actions.shape[1]] = actions
 
     # The envs: replay each current episode from its seed; it must end where the checkpoint was.

@@ -26,7 +26,7 @@ from atari_dqn.runs import checkpoint, rundir
 from atari_dqn.runs.evaluate import periodic_evaluation
 from atari_dqn.runs.metrics import MetricsWriter
 from atari_dqn.runs.progress import Progress, learning_seconds_per_frame
-from atari_dqn.runs.state import Counters, capture, episode_steps_cap, restore, resume_config
+from atari_dqn.runs.state import Counters, action_log_width, capture, restore, resume_config
 from atari_dqn.runs.stopping import StopFlag, TrainResult
 
 
@@ -109,7 +109,7 @@ class Trainer:
         self.score = np.zeros(k)
         self.length = np.zeros(k, dtype=np.int64)  # agent steps into the current episode
         # The actions of the current episodes: with their seeds they let a resume replay them exactly.
-        self.action_log = np.zeros((k, episode_steps_cap(self.config)), dtype=np.uint8)
+        self.action_log = np.zeros((k, action_log_width(self.config)), dtype=np.uint8)
 
     def run(self, until_steps: int | None = None) -> TrainResult:
         """Train until `total_frames` (or `until_steps` agent steps, or a stop signal)."""

@@ -102,7 +102,7 @@ def record(policy: Policy, *, episodes: int, epsilon: float | None = None, seed:
     epsilon = config.eval_epsilon if epsilon is None else epsilon
     env = make_env(config, 1, evaluation=True, protocol=proto.name)
     twin = None if config.game == "catch" else ScreenTwin(config, proto)
-    rec = Recording(config.game, action_names(config.game), proto.name, epsilon)
+    rec = Recording(config.game, action_names(config.game, config.minatar_minimal_actions), proto.name, epsilon)
     was_training = network.training
     network.eval()  # as `evaluate` plays it
     held = _HeldValues(network)
