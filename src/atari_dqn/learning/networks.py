@@ -43,6 +43,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from atari_dqn.learning.noisy import NoisyLinear
+from atari_dqn.learning.patches import conv_hwc
 from atari_dqn.learning.values import ScalarValue, ValueHead, make_value
 
 HIDDEN_UNITS = 512
@@ -93,19 +94,28 @@ class DataEfficientTorso(ConvTorso):
 
 
 class MinAtarTorso(ConvTorso):
-    """conv 16x3x3 s1 unpadded on MinAtar's (channels, 10, 10) states: 1,024 features (Young & Tian 2019)."""
+    """conv 16x3x3 s1 unpadded on MinAtar's (channels, 10, 10) states of 0/1: 1,024 features (Young
+    & Tian 2019). The convolution is one matrix product over unfolded patches (`patches.py`: 3x
+    faster than oneDNN at this size), its features position-major."""
+
+    padding = 0
 
     def __init__(self, history_frames: int = 1, frame_shape: tuple[int, ...] = (4, 10, 10)) -> None:
-        super().__init__([(16, 3, 1)], history_frames, frame_shape, scale=1.0)
+        super().__init__([(16, 3, 1)], history_frames, frame_shape, padding=self.padding, scale=1.0)
+
+    def forward(self, frames: torch.Tensor) -> torch.Tensor:
+        conv = self.convs[0]
+        x = frames.reshape(len(frames), *self.input_shape)
+        return F.relu(conv_hwc(x, conv.weight, conv.bias, self.padding, self.scale))
 
 
-class MinAtarSameTorso(ConvTorso):
+class MinAtarSameTorso(MinAtarTorso):
     """conv 16x3x3 s1 with SAME padding: 1,600 features (Dopamine's MinAtar networks, Revisiting Rainbow)."""
 
-    def __init__(self, history_frames: int = 1, frame_shape: tuple[int, ...] = (4, 10, 10)) -> None:
-        super().__init__([(16, 3, 1)], history_frames, frame_shape, padding=1, scale=1.0)
+    padding = 1
 
 
+CHANNELS_LAST_TORSOS = ("nature", "data-efficient")  # the MinAtar torsos multiply patches instead
 TORSOS = {"nature": NatureTorso, "data-efficient": DataEfficientTorso, "minatar": MinAtarTorso,
           "minatar-same": MinAtarSameTorso}
 
@@ -331,7 +341,8 @@ def build_network(config: Any, num_actions: int, device: torch.device | str = "c
     network = QNetwork(num_actions, config.history_frames, config.frame_shape, bf16=bf16,
                        dueling=config.dueling, noisy_sigma0=config.noisy_sigma0 if config.noisy else None,
                        value=make_value(config), torso=config.torso, hidden_units=config.hidden_units,
-                       channels_last=bf16 or device.type == "cpu", shared_action_bias=config.shared_action_bias)
+                       channels_last=(bf16 or device.type == "cpu") and config.torso in CHANNELS_LAST_TORSOS,
+                       shared_action_bias=config.shared_action_bias)
     network.eval_noise = config.noisy_eval == "noise"
     return network.to(device)
 

@@ -85,6 +85,7 @@ class DeepMindRMSprop(torch.optim.Optimizer):
                         min_squared_gradient=min_squared_gradient, centered=centered, fused=fused,
                         epsilon_outside=epsilon_outside)
         super().__init__(params, defaults)
+        self._view_cache: dict[int, tuple[tuple[int, int, int], tuple[np.ndarray, ...]]] = {}
 
     @torch.no_grad()
     def step(self, closure=None):  # type: ignore[override]
@@ -124,17 +125,31 @@ class DeepMindRMSprop(torch.optim.Optimizer):
 
     def _fused_step(self, group: dict, params: list[torch.Tensor]) -> None:
         kernel = _rmsprop_kernel()
+        scalar = np.float32 if params[0].dtype == torch.float32 else np.float64
+        args = (scalar(group["lr"]), scalar(1.0 - group["gradient_momentum"]),
+                scalar(group["squared_gradient_momentum"]), scalar(1.0 - group["squared_gradient_momentum"]),
+                scalar(group["min_squared_gradient"]), bool(group["centered"]), bool(group.get("epsilon_outside", False)))
         for p in params:
-            state = self.state[p]
-            for key in ("mean_grad", "mean_square"):
-                if state[key].stride() != p.stride():  # loaded in another layout (an older, contiguous network)
-                    state[key] = torch.empty_like(p).copy_(state[key])
-            scalar = np.float32 if p.dtype == torch.float32 else np.float64
-            kernel(_memory(p), _memory(p.grad), _memory(state["mean_grad"]), _memory(state["mean_square"]),
-                   scalar(group["lr"]), scalar(1.0 - group["gradient_momentum"]),
-                   scalar(group["squared_gradient_momentum"]), scalar(1.0 - group["squared_gradient_momentum"]),
-                   scalar(group["min_squared_gradient"]),
-                   bool(group["centered"]), bool(group.get("epsilon_outside", False)))
+            weight, mean_grad, mean_square = self._views(p)
+            if p.dtype != params[0].dtype:
+                args = (type(a)(a) if isinstance(a, bool) else
+                        (np.float32 if p.dtype == torch.float32 else np.float64)(a) for a in args)
+                args = tuple(args)
+            kernel(weight, _memory(p.grad), mean_grad, mean_square, *args)
+
+    def _views(self, p: torch.Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """numpy views of a parameter and its two state tensors, made once while their memory stays
+        the same (they are updated in place; a loaded state brings new tensors, and new views)."""
+        state = self.state[p]
+        for key in ("mean_grad", "mean_square"):
+            if state[key].stride() != p.stride():  # loaded in another layout (an older, contiguous network)
+                state[key] = torch.empty_like(p).copy_(state[key])
+        where = (p.data_ptr(), state["mean_grad"].data_ptr(), state["mean_square"].data_ptr())
+        cached = self._view_cache.get(id(p))
+        if cached is None or cached[0] != where:
+            cached = (where, (_memory(p), _memory(state["mean_grad"]), _memory(state["mean_square"])))
+            self._view_cache[id(p)] = cached
+        return cached[1]
 
 
 # What each optimizer keeps per parameter once it has updated it: tensors shaped like the
