@@ -83,7 +83,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("train", help="train an agent, or resume a run",
                        epilog="Every setting, with its default and unit: 'atari-dqn settings' or docs/settings.md; "
                               "change any with --set KEY=VALUE.")
-    p.add_argument("--game", help="any ALE game, e.g. DemonAttack, pong, ALE/Breakout-v5 (default DemonAttack)")
+    p.add_argument("--game", help="any ALE game, e.g. DemonAttack, pong, ALE/Breakout-v5, or a MinAtar game, e.g. "
+                   "MinAtar/Breakout (default: the agent's, DemonAttack; MinAtar/Breakout for MinAtar agents)")
     p.add_argument("--agent", "--preset", dest="preset", metavar="AGENT",
                    help="the settings to start from: nature (Mnih et al. 2015, the default); report (the student "
                         "report 'Playing ATARI with Reinforcement Learning' on DemonAttack); "

@@ -20,7 +20,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.resume is not None:
         return _resume(args)
     overrides = parse_overrides(args.overrides)
-    overrides["game"] = "DemonAttack" if args.game is None else args.game
+    if args.game is not None:  # else the agent's own game: DemonAttack, or MinAtar's Breakout for its agents
+        overrides["game"] = args.game
     overrides["seed"] = 0 if args.seed is None else args.seed
     for flag, key, value in (("--frames", "total_frames", args.frames), ("--envs", "num_envs", args.envs)):
         if value is None:
@@ -106,13 +107,18 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def cmd_games(args: argparse.Namespace) -> int:
-    from atari_dqn.envs.games import TOY_GAME, all_games, display_name
+    from atari_dqn.envs.games import TOY_GAME, all_games, display_name, minatar_games
+    from atari_dqn.envs.minatar import INSTALL
     from atari_dqn.envs.scores import reference_scores
 
+    print("Atari (ale-py's ROMs):")
     for rom_id in all_games():
         mark = "" if reference_scores(rom_id) else "   (no reference scores)"
         print(f"{display_name(rom_id):24s} {rom_id}{mark}")
-    print(f"{'Catch':24s} {TOY_GAME}   (built-in toy game for tests)")
+    print(f"\nMinAtar (Young & Tian 2019; the GPL extra: {INSTALL}; agents: atari-dqn agents):")
+    for game in minatar_games():
+        print(f"{display_name(game):24s} {game}")
+    print(f"\nbuilt in:\n{'Catch':24s} {TOY_GAME}   (built-in toy game for tests)")
     return 0
 
 
@@ -259,11 +265,14 @@ def cmd_settings(args: argparse.Namespace) -> int:
 
 
 def cmd_agents(args: argparse.Namespace) -> int:
-    from atari_dqn.config import AGENT_SUMMARIES
+    from atari_dqn.config import AGENT_SUMMARIES, MINATAR_AGENTS
 
     width = max(map(len, AGENT_SUMMARIES))
-    for name, summary in AGENT_SUMMARIES.items():
-        print(f"{name:<{width}}  {summary}")
+    for heading, names in (("Atari (84x84 frames, 4 stacked):", [n for n in AGENT_SUMMARIES if n not in MINATAR_AGENTS]),
+                           ("MinAtar (10x10 states; --game MinAtar/Breakout and the other four):", MINATAR_AGENTS)):
+        print(heading)
+        for name in names:
+            print(f"  {name:<{width}}  {AGENT_SUMMARIES[name]}")
     print("train one with: atari-dqn train --agent NAME --game GAME; its settings: atari-dqn settings --agent NAME")
     return 0
 

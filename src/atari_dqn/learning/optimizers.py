@@ -85,7 +85,6 @@ class DeepMindRMSprop(torch.optim.Optimizer):
                         min_squared_gradient=min_squared_gradient, centered=centered, fused=fused,
                         epsilon_outside=epsilon_outside)
         super().__init__(params, defaults)
-        self._view_cache: dict[int, tuple[tuple[int, int, int], tuple[np.ndarray, ...]]] = {}
 
     @torch.no_grad()
     def step(self, closure=None):  # type: ignore[override]
@@ -131,10 +130,9 @@ class DeepMindRMSprop(torch.optim.Optimizer):
                 scalar(group["min_squared_gradient"]), bool(group["centered"]), bool(group.get("epsilon_outside", False)))
         for p in params:
             weight, mean_grad, mean_square = self._views(p)
-            if p.dtype != params[0].dtype:
-                args = (type(a)(a) if isinstance(a, bool) else
-                        (np.float32 if p.dtype == torch.float32 else np.float64)(a) for a in args)
-                args = tuple(args)
+            if p.dtype != params[0].dtype:  # every scalar in the parameter's dtype
+                cast = np.float32 if p.dtype == torch.float32 else np.float64
+                args = tuple(a if isinstance(a, bool) else cast(a) for a in args)
             kernel(weight, _memory(p.grad), mean_grad, mean_square, *args)
 
     def _views(self, p: torch.Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -145,10 +143,11 @@ class DeepMindRMSprop(torch.optim.Optimizer):
             if state[key].stride() != p.stride():  # loaded in another layout (an older, contiguous network)
                 state[key] = torch.empty_like(p).copy_(state[key])
         where = (p.data_ptr(), state["mean_grad"].data_ptr(), state["mean_square"].data_ptr())
-        cached = self._view_cache.get(id(p))
+        cache = self.__dict__.setdefault("_view_cache", {})  # not in copies made by copy or pickle
+        cached = cache.get(id(p))
         if cached is None or cached[0] != where:
             cached = (where, (_memory(p), _memory(state["mean_grad"]), _memory(state["mean_square"])))
-            self._view_cache[id(p)] = cached
+            cache[id(p)] = cached
         return cached[1]
 
 

@@ -11,7 +11,7 @@ import torch
 
 from atari_dqn import checks
 from atari_dqn import config as _config
-from atari_dqn.config import Config
+from atari_dqn.config import Config, is_minatar
 from atari_dqn.errors import UserError
 from atari_dqn.runs.rundir import CONFIG_FILE, MODEL_FILE
 
@@ -99,7 +99,8 @@ def describe_network(config: Config) -> str:
     kinds = [name for name, on in (("dueling", config.dueling), ("noisy", config.noisy)) if on]
     if config.distribution != "none":
         kinds.append(config.distribution.upper())
-    return f"{' '.join(kinds) or 'Nature'} Q-network"
+    family = "MinAtar" if is_minatar(config.game) else "Nature"
+    return f"{' '.join(kinds) or family} Q-network"
 
 
 @dataclass(frozen=True)
