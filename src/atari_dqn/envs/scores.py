@@ -1,4 +1,5 @@
-"""Published reference scores per game, and how a measured score compares with them."""
+"""Published reference scores per game, and how a measured score compares with them: Atari's
+57-game table, Atari 100k, and MinAtar's published returns (Young & Tian 2019)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ from functools import cache
 from importlib import resources
 from typing import Any
 
+from atari_dqn.config import MINATAR_PREFIX, is_minatar
 from atari_dqn.envs.games import display_name
 
 BASELINES = "57-game no-op baselines"
@@ -79,6 +81,8 @@ def comparison(mean_score: float, rom_id: str) -> dict[str, Any] | None:
 
     This is what `atari-dqn eval` prints and writes to its JSON file.
     """
+    if is_minatar(rom_id):
+        return minatar_comparison(mean_score, rom_id)
     ref = reference_scores(rom_id)
     if ref is None:
         return None
@@ -99,6 +103,8 @@ def comparison_lines(mean_score: float, rom_id: str) -> list[str]:
     c = comparison(mean_score, rom_id)
     if c is None:
         return [f"no reference scores for {rom_id}"]
+    if is_minatar(rom_id):
+        return minatar_comparison_lines(c)
     dqn = c["nature_dqn"]
     if dqn["mean"] is None or dqn["std"] is None:
         nature = f"{NATURE_DQN}: not reported"
@@ -163,3 +169,89 @@ def atari100k_table(results: dict[str, list[float]]) -> str:
                      f"{statistic(ours):.3f} |")
     return "\n".join(lines) + "\n"
 
+
+
+# ----------------------------------------------------------------- MinAtar
+MINATAR_SOURCE = "src/atari_dqn/data/minatar_scores.csv (see data/SOURCES.md)"
+MINATAR_AGENT_LABELS = {"dqn": "Young & Tian 2019 DQN", "dqn-no-replay": "Young & Tian 2019 DQN without replay",
+                        "ac-0.8": "Young & Tian 2019 AC(0.8)", "ac-0": "Young & Tian 2019 AC(0)",
+                        "random": "uniform random actions"}
+
+
+@dataclass(frozen=True)
+class MinAtarScore:
+    """One row of `data/minatar_scores.csv`: a published (or, for `random`, measured) return."""
+
+    game: str  # MinAtar's name: 'breakout', 'space_invaders'
+    agent: str  # dqn, dqn-no-replay, ac-0.8, ac-0, random
+    frames: int | None  # where on the training curve (None: random play)
+    value: float
+    statistic: str
+    seeds: int
+    source: str
+    approximate: str  # how it was read (from a figure), or empty
+
+    @property
+    def label(self) -> str:
+        where = f" at {self.frames / 1e6:g}M frames" if self.frames else ""
+        return f"{MINATAR_AGENT_LABELS.get(self.agent, self.agent)}{where}"
+
+
+@cache
+def _minatar() -> tuple[MinAtarScore, ...]:
+    path = resources.files("atari_dqn").joinpath("data", "minatar_scores.csv")
+    with path.open(encoding="utf-8", newline="") as file:
+        return tuple(MinAtarScore(row["game"], row["agent"], int(row["frames"]) if row["frames"] else None,
+                                  float(row["value"]), row["statistic"], int(row["seeds"]), row["source"],
+                                  row["approximate"]) for row in csv.DictReader(file))
+
+
+def minatar_scores(game: str) -> list[MinAtarScore]:
+    """Every published (and the measured random) return of a MinAtar game ('minatar/breakout' or 'breakout')."""
+    name = game[len(MINATAR_PREFIX):] if is_minatar(game) else game
+    return [row for row in _minatar() if row.game == name]
+
+
+def minatar_reference(game: str, agent: str = "dqn") -> MinAtarScore | None:
+    """One agent's published return on a MinAtar game; None where the table has none."""
+    return next((row for row in minatar_scores(game) if row.agent == agent), None)
+
+
+def minatar_comparison(mean_score: float, game: str) -> dict[str, Any] | None:
+    """A mean score beside Young & Tian's published DQN return and random play, for a MinAtar game.
+
+    The published values are training returns (the mean of the last 100 training episodes, with the
+    agent's exploration on), not evaluation scores: the comparison says so."""
+    dqn, random = minatar_reference(game, "dqn"), minatar_reference(game, "random")
+    if dqn is None or random is None:
+        return None
+    return {"game": display_name(game), "mean_score": mean_score, "random": random.value,
+            "published": {"label": dqn.label, "value": dqn.value, "statistic": dqn.statistic,
+                          "seeds": dqn.seeds, "approximate": dqn.approximate, "source": dqn.source},
+            "note": "the published value is a training return (exploration on), not an evaluation score",
+            "source": MINATAR_SOURCE}
+
+
+def minatar_comparison_lines(c: dict[str, Any]) -> list[str]:
+    published = c["published"]
+    return [f"{c['game']}: mean score {c['mean_score']:.1f}",
+            f"random {_num(c['random'])}; {published['label']}: about {_num(published['value'])} "
+            f"({published['statistic']}, {published['seeds']} seeds; {published['approximate']})",
+            f"({c['note']})"]
+
+
+def minatar_table(results: dict[str, dict[str, list[float]]], frames: dict[str, int] | None = None) -> str:
+    """A markdown table of MinAtar training returns: per game, each agent's mean over its seeds with the
+    standard error (results: game -> agent -> one final training return per seed), beside random play
+    and Young & Tian's published DQN."""
+    lines = ["| game | random | " + MINATAR_AGENT_LABELS["dqn"] + " (5M frames, 30 seeds) | agent | seeds | "
+             "training return (mean ± s.e.) |", "| --- | ---: | ---: | --- | ---: | ---: |"]
+    for game in sorted(results):
+        dqn, random = minatar_reference(game, "dqn"), minatar_reference(game, "random")
+        for agent, values in sorted(results[game].items()):
+            mean = statistics.fmean(values)
+            error = statistics.stdev(values) / len(values) ** 0.5 if len(values) > 1 else float("nan")
+            spread = f"{mean:.2f} ± {error:.2f}" if len(values) > 1 else f"{mean:.2f}"
+            lines.append(f"| {display_name(game)} | {_num(random.value) if random else ''} | "
+                         f"{'≈' + _num(dqn.value) if dqn else ''} | {agent} | {len(values)} | {spread} |")
+    return "\n".join(lines) + "\n"

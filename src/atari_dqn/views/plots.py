@@ -31,7 +31,8 @@ import numpy as np
 
 from atari_dqn.config import make_config
 from atari_dqn.envs.games import display_name
-from atari_dqn.envs.scores import reference_scores
+from atari_dqn.config import is_minatar
+from atari_dqn.envs.scores import minatar_scores, reference_scores
 from atari_dqn.files import write_text
 from atari_dqn.runs.rundata import RunData
 from atari_dqn.views.statistics import MOVING_AVERAGE_EPISODES, moving_average, seed_band
@@ -283,7 +284,10 @@ def _finite_list(values: np.ndarray) -> list[float | None]:
 def _references(ax, game: str, warn, top: float | None = None) -> dict[str, float] | None:
     """The published random, human and Nature DQN scores as horizontal lines. With `top` (the
     highest value the data reach), a line far above it is named in a note at the top of the plot
-    instead, so that an early curve is not squashed against the x axis."""
+    instead, so that an early curve is not squashed against the x axis. A MinAtar game: random
+    play as a line, the published returns as points at their frame counts (`_minatar_references`)."""
+    if is_minatar(game):
+        return _minatar_references(ax, game)
     ref = reference_scores(game)
     if ref is None:
         warn(f"note: no published scores for {display_name(game)} in the reference table; "
@@ -304,6 +308,25 @@ def _references(ax, game: str, warn, top: float | None = None) -> dict[str, floa
         ax.text(0.01, 0.98, "above this scale: " + "; ".join(above), transform=ax.transAxes, va="top",
                 fontsize=7, color="dimgrey")
     return lines
+
+
+def _minatar_references(ax, game: str) -> dict[str, float] | None:
+    """MinAtar's published returns (Young & Tian 2019, read from their figure: approximate) as
+    points at their frame counts, with a bar of the figure's reading error (5% of the value's
+    axis, taken as 5% of the value), and random play as a line."""
+    drawn: dict[str, float] = {}
+    rows = [r for r in minatar_scores(game) if r.agent in ("dqn", "dqn-no-replay", "random")]  # the DQN family
+    for row, marker in zip(sorted(rows, key=lambda r: r.agent), "osD^v"):
+        label = f"{row.label}: ≈{row.value:g}" + (f" ({row.seeds} seeds, read from their figure)"
+                                                    if row.approximate else "")
+        if row.frames is None:
+            ax.axhline(row.value, color="grey", linestyle=":", linewidth=1.0, label=label)
+        else:
+            ax.errorbar([_millions(np.array([row.frames]))[0]], [row.value], yerr=[0.05 * row.value],
+                        color="black" if row.agent == "dqn" else "grey", marker=marker, markersize=6,
+                        linestyle="none", capsize=3, label=label)
+        drawn[row.label] = row.value
+    return drawn or None
 
 
 def _dopamine_lines(ax, game: str, runs: list[RunData], last_frame: float,

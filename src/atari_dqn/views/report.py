@@ -8,6 +8,11 @@ score, the inspect views and video when the run has them (`inspect`), and the se
 the run departs from the paper. With runs of several games it adds a table of human-normalized
 scores with their median and interquartile mean, each with a stratified-bootstrap 95% interval
 (Agarwal et al. 2021, as the `rliable` package computes them).
+
+A MinAtar run is compared as its papers report: by its training return (the mean of the last 100
+training episodes, exploration on) at the published frame count, beside Young & Tian's DQN and
+random play; its evaluation is shown too, but has no published counterpart. Several MinAtar runs
+get a table of run against paper per game (mean ± standard error over seeds, by agent).
 """
 
 from __future__ import annotations
@@ -22,14 +27,15 @@ from typing import Any
 
 import numpy as np
 
-from atari_dqn.config import AGENT_SUMMARIES, PRESETS, make_config
+from atari_dqn.config import AGENT_SUMMARIES, PRESETS, is_minatar, make_config
 from atari_dqn.envs.games import display_name
-from atari_dqn.envs.scores import human_normalized, reference_scores
+from atari_dqn.envs.scores import human_normalized, minatar_reference, minatar_table, reference_scores
 from atari_dqn.files import write_text
 from atari_dqn.runs import rundir
 from atari_dqn.runs.rundata import RunData
 from atari_dqn.views.plots import plot_runs
-from atari_dqn.views.statistics import BOOTSTRAP_REPS, iqm, median_of_game_means, stratified_bootstrap_ci
+from atari_dqn.views.statistics import (BOOTSTRAP_REPS, iqm, median_of_game_means, stratified_bootstrap_ci,
+                                        training_return)
 
 INSPECT_FILES = ("extremes.png", "value-trace.png", "tsne.png", "saliency.png", "episode.mp4")
 
@@ -134,7 +140,10 @@ def differing_settings(run: RunData) -> list[tuple[str, Any, Any]]:
 
 
 def paper_deviations(run: RunData) -> list[str]:
-    """The ways this run departs from Mnih et al. 2015, in words (docs/deviations.md has them all)."""
+    """The ways this run departs from Mnih et al. 2015 (a MinAtar run: from its agent's paper), in
+    words (docs/deviations.md has them all)."""
+    if is_minatar(run.config.game):
+        return _minatar_deviations(run)
     nature = make_config("nature").to_dict()
     out = []
     for key, value in run.config.to_dict().items():
@@ -186,6 +195,21 @@ def _table(rows: list[list[str]], header: list[str]) -> str:
     return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
 
 
+def _minatar_deviations(run: RunData) -> list[str]:
+    c = run.config
+    paper = make_config(c.preset) if c.preset in PRESETS else c
+    out = [f"the {c.preset} agent: {AGENT_SUMMARIES.get(c.preset, 'not a known agent')}"]
+    out += [f"{k} = {v} (the paper: {p})" for k, v, p in differing_settings(run) if k != "total_frames"]
+    if c.total_frames < paper.total_frames:
+        out.append(f"trained for {c.total_frames:,} frames of the paper's {paper.total_frames:,}")
+    out.append("each episode starts with MinAtar's sticky last action 0 (its own reset keeps the previous "
+               "episode's), so that an episode follows from its seed and actions (exact resume)")
+    out.append(f"evaluation episodes are capped at {100_000:,} frames (the papers evaluate none; training has no cap)")
+    out.append("the convolution's features are flattened position-major (as Dopamine's networks do), not "
+               "filter-major as torch's: the same function up to an ordering of the next layer's inputs")
+    return out
+
+
 def _run_section(summary: RunSummary, out: Path, slug: str, figures: list[Path] | None) -> str:
     run, c = summary.run, summary.run.config
     name = display_name(c.game)
@@ -199,6 +223,8 @@ def _run_section(summary: RunSummary, out: Path, slug: str, figures: list[Path] 
     parts.append("<h3>Settings changed from the preset</h3>" + (
         _table([[k, v, p] for k, v, p in changed], ["setting", "this run", f"{c.preset} preset"]) if changed
         else "<p>None: every setting is the preset's.</p>"))
+    if is_minatar(c.game):
+        parts.append("<h3>Training return against the paper</h3>" + _minatar_return(run))
     parts.append("<h3>Final evaluation</h3>" + _evaluation(summary))
     if figures is not None:
         parts.append("<h3>Training curves</h3>" + "".join(
@@ -207,6 +233,30 @@ def _run_section(summary: RunSummary, out: Path, slug: str, figures: list[Path] 
     parts.append("<h3>Where this run departs from the paper</h3><ul>" + "".join(
         f"<li>{html.escape(d)}</li>" for d in paper_deviations(run)) + "</ul>")
     return "<section>" + "\n".join(parts) + "</section>"
+
+
+def published_frames(run: RunData) -> int:
+    """Where a MinAtar run's return is read: at its paper's length (Young & Tian's 5M frames for
+    minatar-dqn, Revisiting Rainbow's 10M for the others: the preset's total_frames), or its own end."""
+    return PRESETS.get(run.config.preset, {}).get("total_frames", run.config.total_frames)
+
+
+def _minatar_return(run: RunData) -> str:
+    frames = published_frames(run)
+    at = training_return(run.episodes["frames"], run.episodes["score"], frames)
+    dqn, random = minatar_reference(run.config.game, "dqn"), minatar_reference(run.config.game, "random")
+    trained = int(np.nanmax(run.episodes["frames"])) if len(run.episodes["frames"]) else 0
+    rows = [["this run", "" if at is None else f"{at[0]:.2f}",
+             "no training episode has ended yet" if at is None else
+             f"mean of the last {at[1]} training episodes by {min(frames, trained):,} frames"
+             + ("" if trained >= frames else f" (the run has not reached {frames:,} frames yet)")]]
+    if dqn is not None:
+        rows.append([dqn.label, f"≈{dqn.value:g}", f"{dqn.statistic}; {dqn.seeds} seeds; {dqn.approximate}"])
+    if random is not None:
+        rows.append(["random", f"{random.value:g}", random.statistic])
+    return _table(rows, ["agent", "training return", "how"]) + (
+        "<p class=note>MinAtar's papers report training returns (the agent's exploration on), so this is the "
+        "comparison with them; Revisiting Rainbow (Obando-Ceron & Castro 2021) publishes figures only.</p>")
 
 
 def _evaluation(summary: RunSummary) -> str:
@@ -233,6 +283,8 @@ def _evaluation(summary: RunSummary) -> str:
     text = _table(rows, ["agent", "score", "how"])
     if summary.human_normalized is not None:
         text += f"<p>Human-normalized score: <b>{summary.human_normalized:.1f}%</b> (0% random, 100% human).</p>"
+    elif is_minatar(summary.run.config.game):
+        text += "<p>MinAtar's papers publish training returns, not evaluation scores: see the training return above.</p>"
     else:
         text += "<p>No published scores for this game: no human-normalized score.</p>"
     return text + f"<p class=note>From {html.escape(summary.evaluation_file or '')}.</p>" + left_out
@@ -267,7 +319,36 @@ def _inspect_views(run: RunData, out: Path, slug: str) -> str:
     return "".join(parts)
 
 
+def minatar_results(runs: list[RunData]) -> dict[str, dict[str, list[float]]]:
+    """Each MinAtar run's training return at its paper's frame count, by game and agent (runs
+    with no ended episode left out)."""
+    results: dict[str, dict[str, list[float]]] = {}
+    for run in runs:
+        if not is_minatar(run.config.game):
+            continue
+        at = training_return(run.episodes["frames"], run.episodes["score"], published_frames(run))
+        if at is not None:
+            results.setdefault(run.config.game, {}).setdefault(run.config.preset, []).append(at[0])
+    return results
+
+
 def _aggregate_section(summaries: list[RunSummary]) -> str:
+    minatar = minatar_results([s.run for s in summaries])
+    table = ""
+    if minatar:
+        header, _, *rows = [[cell.strip() for cell in line.strip("|").split("|")]
+                            for line in minatar_table(minatar).splitlines()]
+        table = ("<h2>MinAtar: run against paper</h2>" + _table(rows, header) +
+                 "<p class=note>Training returns (the mean of the last 100 training episodes) at each agent's "
+                 "paper's frame count; ± the standard error over seeds. Young & Tian's values are read from "
+                 "their figure (about ±5%).</p>")
+    summaries = [s for s in summaries if not is_minatar(s.run.config.game)]
+    if not summaries:
+        return table
+    return table + _atari_aggregate(summaries)
+
+
+def _atari_aggregate(summaries: list[RunSummary]) -> str:
     by_game: dict[str, list[float]] = {}
     rows = []
     for s in summaries:

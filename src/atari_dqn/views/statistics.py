@@ -34,6 +34,16 @@ def moving_average(values: np.ndarray, window: int = MOVING_AVERAGE_EPISODES) ->
     return (sums[ends] - sums[starts]) / (ends - starts)
 
 
+def training_return(frames: np.ndarray, scores: np.ndarray, at_frames: int | None = None,
+                    window: int = MOVING_AVERAGE_EPISODES) -> tuple[float, int] | None:
+    """The metric MinAtar's papers report: the mean score of the last `window` training episodes
+    that ended by `at_frames` (by the end, when None), with how many there were; None before the
+    first episode has ended."""
+    ended = np.ones(len(frames), dtype=bool) if at_frames is None else np.asarray(frames) <= at_frames
+    last = np.asarray(scores, dtype=float)[ended][-window:]
+    return (float(last.mean()), len(last)) if len(last) else None
+
+
 @dataclass
 class Band:
     """Several seeds' curves on one grid of frames: their mean and a 95% confidence interval."""
