@@ -107,9 +107,9 @@ def build_parser() -> argparse.ArgumentParser:
                        epilog="Each run is an ordinary run directory SWEEP_DIR/GAME-AGENT-seedN; run the same command "
                               "again (or --resume SWEEP_DIR) to continue a stopped sweep, skipping finished runs.")
     p.add_argument("--games", help="comma-separated games, e.g. Breakout,Pong")
-    p.add_argument("--suite", choices=("atari5", "atari100k", "atari57"),
-                   help="a named set of games (atari100k also trains under its protocol)")
-    p.add_argument("--agents", default="nature", help="comma-separated agents (default nature)")
+    p.add_argument("--suite", choices=("atari5", "atari100k", "atari57", "minatar"),
+                   help="a named set of games (atari100k also trains under its protocol; minatar: MinAtar's five)")
+    p.add_argument("--agents", help="comma-separated agents (default nature; minatar-dqn for --suite minatar)")
     p.add_argument("--seeds", default="0", help="seeds: 0-4, 0,2,5 or 3 (default 0)")
     p.add_argument("--frames", type=_frame_count, help="training length of every run in emulator frames, e.g. 10M "
                                                          "(default: each agent's own, 200M for nature)")

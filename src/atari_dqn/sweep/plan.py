@@ -49,8 +49,9 @@ class RunSpec:
 
 
 def run_name(game: str, agent: str, seed: int) -> str:
-    """A sweep's run folder, inside SWEEP_DIR: GAME-AGENT-seedN."""
-    return f"{game}-{agent}-seed{seed}"
+    """A sweep's run folder, inside SWEEP_DIR: GAME-AGENT-seedN (a MinAtar game's 'minatar/breakout'
+    as minatar-breakout)."""
+    return f"{game.replace('/', '-')}-{agent}-seed{seed}"
 
 
 # ----------------------------------------------------------------- parsing the command line
@@ -75,7 +76,7 @@ def parse_seeds(text: str) -> list[int]:
 
 
 def suite_games(suite: str) -> list[str]:
-    """The ROM ids of a named suite: atari5, atari100k (26 games) or atari57."""
+    """The game ids of a named suite: atari5, atari100k (26 games), atari57 or minatar (its five)."""
     import csv
 
     from atari_dqn.envs.scores import _atari100k
@@ -91,7 +92,11 @@ def suite_games(suite: str) -> list[str]:
 
         with resources.files("atari_dqn").joinpath("data", "atari_scores.csv").open(newline="") as f:
             return sorted(normalize_game(row["game"]) for row in csv.DictReader(f) if "57-game" in row["source_notes"])
-    raise UserError(f"--suite {suite!r}: choose atari5, atari100k or atari57")
+    if suite == "minatar":
+        from atari_dqn.envs.games import minatar_games
+
+        return minatar_games()
+    raise UserError(f"--suite {suite!r}: choose atari5, atari100k, atari57 or minatar")
 
 
 def plan(out: Path, games: list[str], agents: list[str], seeds: list[int], *, frames: int | None = None,
