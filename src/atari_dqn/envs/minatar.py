@@ -148,3 +148,52 @@ def action_names(game: str, minimal_actions: bool = False) -> list[str]:
     if not minimal_actions:
         return list(ACTION_NAMES)
     return [ACTION_NAMES[i] for i in _minatar().Environment(name).minimal_action_set()]
+
+
+# The colour of each channel on the screen `render` draws, in channel order (MinAtar has at most 10):
+# our own palette of distinct colours that all stand out from the black background.
+PALETTE = np.array([
+    (255, 215, 0),    # gold
+    (0, 170, 255),    # sky blue
+    (235, 60, 50),    # red
+    (60, 200, 70),    # green
+    (190, 90, 220),   # violet
+    (255, 140, 0),    # orange
+    (235, 235, 235),  # white
+    (0, 140, 140),    # teal
+    (255, 120, 190),  # pink
+    (170, 125, 65),   # brown
+], dtype=np.uint8)
+GRID_COLOUR = (40, 40, 40)  # the thin lines between cells: dark grey, so empty cells stay black
+CELL_PIXELS = 16  # each cell of the 10x10 grid as 16x16 pixels: a 160x160 screen
+
+
+def render(state: np.ndarray, cell: int = CELL_PIXELS) -> np.ndarray:
+    """One MinAtar state (C, 10, 10) of 0/1 as an RGB image (10 * cell, 10 * cell, 3) uint8, for a
+    person to look at (MinAtar has no screen of its own): each channel in its PALETTE colour on black,
+    the highest channel index winning where several are on in one cell (as MinAtar's own display
+    orders them), each cell `cell` pixels square with a one-pixel dark grey line at its top and left."""
+    state = np.asarray(state)
+    if state.ndim != 3 or not 0 < state.shape[0] <= len(PALETTE):
+        raise ValueError(f"a MinAtar state is (channels <= {len(PALETTE)}, H, W), got shape {state.shape}")
+    on = state.astype(bool)
+    top = len(on) - 1 - np.argmax(on[::-1], axis=0)  # the highest channel on in each cell
+    cells = np.where(on.any(axis=0)[..., None], PALETTE[top], np.uint8(0))  # (H, W, 3)
+    image = np.repeat(np.repeat(cells, cell, axis=0), cell, axis=1)
+    if cell > 2:
+        image[::cell, :] = GRID_COLOUR
+        image[:, ::cell] = GRID_COLOUR
+    return image
+
+
+def channel_names(game: str) -> list[str]:
+    """The names of MinAtar `game`'s channels ('minatar/breakout' or 'breakout'), in channel order,
+    as the minatar package names them (its game's `channels` table, e.g. 'paddle', 'ball'); 'channel i'
+    where this package version has no such table."""
+    name = game.split("/", 1)[-1]
+    env = _minatar().Environment(name)
+    table = getattr(getattr(env, "env", None), "channels", None)
+    count = env.state_shape()[2]
+    if not isinstance(table, dict) or sorted(table.values()) != list(range(count)):
+        return [f"channel {i}" for i in range(count)]
+    return [n for n, _ in sorted(table.items(), key=lambda item: item[1])]
