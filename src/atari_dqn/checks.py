@@ -163,8 +163,10 @@ def rng(value: Any, name: str = "rng") -> Any:
     return value
 
 
-def observations(value: Any, history_frames: int, name: str = "observations") -> Any:
-    """A batch of K >= 1 stacked screens, (K, history_frames, 84, 84) uint8 in [0, 255].
+def observations(value: Any, history_frames: int, name: str = "observations",
+                 frame_shape: tuple[int, ...] = FRAME_SHAPE) -> Any:
+    """A batch of K >= 1 stacked screens, (K, history_frames, 84, 84) uint8 in [0, 255], or of
+    another `frame_shape` (a MinAtar game's (channels, 10, 10): `config.frame_shape`).
 
     uint8 is the documented type and passes through as it is (a torch uint8 tensor too). Anything
     else that converts to uint8 without loss is converted: a list, an integer or float array whose
@@ -173,7 +175,7 @@ def observations(value: Any, history_frames: int, name: str = "observations") ->
     """
     import numpy as np
 
-    want = (history_frames, *FRAME_SHAPE)
+    want = (history_frames, *frame_shape)
     torch = sys.modules.get("torch")
     if torch is not None and isinstance(value, torch.Tensor):
         if value.dtype == torch.uint8:
@@ -202,7 +204,7 @@ def observations(value: Any, history_frames: int, name: str = "observations") ->
 
 def _check_shape(shape: tuple[int, ...], want: tuple[int, ...], name: str) -> None:
     expected = f"(K, {', '.join(map(str, want))})"
-    if len(shape) != 4 or tuple(shape[1:]) != want:
+    if len(shape) != 1 + len(want) or tuple(shape[1:]) != want:
         hint = "; one observation needs its batch axis: observations[None]" if tuple(shape) == want else ""
         raise _line(name, f"expected a batch of shape {expected}, got shape {tuple(shape)}{hint}")
     if shape[0] == 0:

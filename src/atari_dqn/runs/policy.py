@@ -30,15 +30,21 @@ class Policy:
     device: torch.device
     note: str | None = None  # why these weights were chosen, when a run directory offered two
 
+    def _checked(self, observations: np.ndarray) -> np.ndarray:
+        """A batch of this game's observations (its history and frame shape), as `checks.observations` takes it."""
+        return checks.observations(observations, self.config.history_frames,
+                                   frame_shape=_config.frame_shape(self.config.game))
+
     @torch.no_grad()
     def q_values(self, observations: np.ndarray) -> np.ndarray:
-        """Q(s, a) for every action: (K, history, 84, 84) uint8 -> (K, num_actions) float32.
+        """Q(s, a) for every action: (K, history, 84, 84) uint8 -> (K, num_actions) float32 (a MinAtar
+        game's observations: (K, 1, channels, 10, 10) of 0/1, as its env gives them).
 
         uint8 is the documented type (`history` is the config's history_frames, 4 for every preset);
         a list, or an integer or float array whose values are all whole numbers in [0, 255], is
         converted without loss. Any other batch (one observation without its batch axis, frames
         scaled to [0, 1], another screen size) raises UserError: see `checks.observations`."""
-        observations = checks.observations(observations, self.config.history_frames)
+        observations = self._checked(observations)
         return self.network(torch.as_tensor(observations, device=self.device)).float().cpu().numpy()
 
     @torch.no_grad()
@@ -46,7 +52,7 @@ class Policy:
         """The last hidden layer (K, H: the config's hidden_units, 512, or 256 for der; a dueling head's
         two streams side by side, twice that) and Q(s, a) (K, num_actions) of a batch of observations
         (taken as `q_values` takes them)."""
-        observations = checks.observations(observations, self.config.history_frames)
+        observations = self._checked(observations)
         features, q = self.network.features_and_q(torch.as_tensor(observations, device=self.device))
         return features.float().cpu().numpy(), q.float().cpu().numpy()
 
@@ -56,7 +62,7 @@ class Policy:
         with `rng` (a fresh one if None); `epsilon` is a probability, in [0, 1]."""
         from atari_dqn.learning.agent import epsilon_greedy
 
-        observations = checks.observations(observations, self.config.history_frames)
+        observations = self._checked(observations)
         epsilon, rng = checks.probability(epsilon, "epsilon"), checks.rng(rng)
         return epsilon_greedy(self.network, observations, epsilon, rng or np.random.default_rng(), self.device)
 
