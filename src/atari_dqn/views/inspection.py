@@ -7,7 +7,7 @@ RUN/inspect (or --out), from this module:
 - `steps.csv`: one row per agent step of every episode (episode, step, action, reward, V, each Q);
 - `extremes.png` / `extremes.json`: the steps with the highest and the lowest max-Q, each with
   the full-colour screen, the four 84x84 frames the network saw and every action's Q by name
-  (the report's two frames);
+  (the report's two frames); `extremes.npz` holds those frames and screens;
 - `value-trace.png` / `value-trace.csv`: V(s) = max_a Q(s, a) at every step of the first
   episode, with the screens at its three highest peaks and three deepest dips and the rewards
   marked on the time axis (Nature Figure 3);
@@ -18,6 +18,16 @@ RUN/inspect (or --out), from this module:
   extreme states: how much blurring each spot of the newest frame changes the Q values;
 - `episode.mp4`: the first episode at the game's speed (15 agent steps a second), each action's
   Q drawn as a bar beside the screen and the chosen action marked.
+
+On MinAtar's games (10x10 states of C boolean channels, no screen of their own) the same files
+are written, with the state drawn in colour (`envs.minatar.render`: one colour per channel, 160x160)
+as the screen of the value trace's and the t-SNE map's thumbnails and of the video:
+- `extremes.png` shows, beside that screen, the C channels the network saw, each a 10x10 image in
+  its screen colour titled by the channel's name (`extremes.npz`: the (1, C, 10, 10) states);
+- `saliency.png` / `saliency.json` are occlusion saliency (`views.saliency.occlusion_saliency`):
+  how much clearing every channel of each cell changes the Q values, a 10x10 grid over the screen;
+- `episode.mp4` plays at 10 agent steps a second (a MinAtar step is one game step; at 10 a
+  second the ball, cars and fish can be followed by eye).
 
 Each episode is printed as it ends. Ctrl-C keeps the episodes that had ended: their steps go to
 `partial-steps.csv` and `partial-inspect.json` (the figures need every episode).
@@ -34,17 +44,25 @@ from pathlib import Path
 
 import numpy as np
 
+from atari_dqn.config import is_minatar
 from atari_dqn.envs.games import display_name
+from atari_dqn.envs.minatar import CELL_PIXELS, PALETTE, channel_names, render
 from atari_dqn.errors import UserError
 from atari_dqn.files import atomic_write, write_text
 from atari_dqn.runs.policy import Policy
 from atari_dqn.runs.rundir import INSPECT_FILE, PARTIAL_PREFIX
-from atari_dqn.views.recording import Recording, RecordingInterrupted, record
+from atari_dqn.views.recording import Extreme, Recording, RecordingInterrupted, record
 from atari_dqn.views.saliency import perturbation_saliency
 
 __all__ = ["RecordingInterrupted", "peaks_and_dips", "record", "tsne_map", "write_outputs", "write_partial"]
 
 FPS = 15  # 60 emulator frames a second, 4 frames an agent step
+MINATAR_FPS = 10  # a MinAtar agent step is one game step: 10 a second is slow enough to follow
+
+
+def video_fps(game: str) -> int:
+    """Agent steps a second in `game`'s video: the game's speed on Atari, MINATAR_FPS on MinAtar."""
+    return MINATAR_FPS if is_minatar(game) else FPS
 
 
 def peaks_and_dips(values: np.ndarray, count: int = 3) -> tuple[list[int], list[int]]:
@@ -132,21 +150,10 @@ def _q_bars(ax, rec: Recording, q: np.ndarray, action: int) -> None:
 
 def _extremes(rec: Recording, out: Path) -> list[Path]:
     name = display_name(rec.game)
-    fig = _figure(11, 5)
-    rows = fig.subplots(2, 6, gridspec_kw={"width_ratios": [1.6, 1, 1, 1, 1, 1.8]})
+    draw = _minatar_extreme_rows if is_minatar(rec.game) else _atari_extreme_rows
+    fig = draw(rec)
     data = {}
-    for row, (label, extreme) in zip(rows, (("highest", rec.highest), ("lowest", rec.lowest))):
-        row[0].imshow(extreme.screen)
-        row[0].set_title(f"{label} max-Q {extreme.value:.3f}\nepisode {extreme.episode + 1}, step {extreme.step}",
-                         fontsize=8)
-        for i, frame in enumerate(extreme.stack):
-            row[1 + i].imshow(frame, cmap="gray", vmin=0, vmax=255)
-            row[1 + i].set_title(f"frame t-{len(extreme.stack) - 1 - i}" if i < len(extreme.stack) - 1 else "frame t",
-                                 fontsize=7)
-        for ax in row[:5]:
-            ax.set_xticks([])
-            ax.set_yticks([])
-        _q_bars(row[5], rec, extreme.q, extreme.action)
+    for label, extreme in (("highest", rec.highest), ("lowest", rec.lowest)):
         data[label] = {"episode": extreme.episode, "step": extreme.step, "max_q": extreme.value,
                        "q": {n: float(v) for n, v in zip(rec.action_names, extreme.q)},
                        "action": rec.action_names[extreme.action]}
@@ -160,6 +167,59 @@ def _extremes(rec: Recording, out: Path) -> list[Path]:
         open(tmp, "wb"), highest_stack=rec.highest.stack, highest_screen=rec.highest.screen,
         lowest_stack=rec.lowest.stack, lowest_screen=rec.lowest.screen))
     return [figure, json_path, arrays]
+
+
+def _extreme_title(label: str, extreme: Extreme) -> str:
+    return f"{label} max-Q {extreme.value:.3f}\nepisode {extreme.episode + 1}, step {extreme.step}"
+
+
+def _no_ticks(ax) -> None:
+    ax.set_xticks([])
+    ax.set_yticks([])
+
+
+def _atari_extreme_rows(rec: Recording):
+    """The extremes figure on Atari: a row per extreme, its screen, the frames the network saw
+    (its history of 84x84 grey frames) and every action's Q."""
+    fig = _figure(11, 5)
+    rows = fig.subplots(2, 6, gridspec_kw={"width_ratios": [1.6, 1, 1, 1, 1, 1.8]})
+    for row, (label, extreme) in zip(rows, (("highest", rec.highest), ("lowest", rec.lowest))):
+        row[0].imshow(extreme.screen)
+        row[0].set_title(_extreme_title(label, extreme), fontsize=8)
+        for i, frame in enumerate(extreme.stack):
+            row[1 + i].imshow(frame, cmap="gray", vmin=0, vmax=255)
+            row[1 + i].set_title(f"frame t-{len(extreme.stack) - 1 - i}" if i < len(extreme.stack) - 1 else "frame t",
+                                 fontsize=7)
+        for ax in row[:5]:
+            _no_ticks(ax)
+        _q_bars(row[5], rec, extreme.q, extreme.action)
+    return fig
+
+
+def _minatar_extreme_rows(rec: Recording):
+    """The extremes figure on MinAtar: a row per extreme, its rendered screen, the C channels the
+    network saw (each 10x10, in its screen colour, titled by its name; in two rows) and every
+    action's Q."""
+    from matplotlib.colors import ListedColormap
+
+    names = channel_names(rec.game)
+    columns = (len(names) + 1) // 2
+    fig = _figure(7.6 + 0.8 * columns, 5.6)
+    grid = fig.add_gridspec(2, 3, width_ratios=[1.6, 0.55 * columns, 1.8])
+    for r, (label, extreme) in enumerate((("highest", rec.highest), ("lowest", rec.lowest))):
+        screen = fig.add_subplot(grid[r, 0])
+        screen.imshow(extreme.screen)
+        screen.set_title(_extreme_title(label, extreme), fontsize=8)
+        _no_ticks(screen)
+        cells = grid[r, 1].subgridspec(2, columns)
+        for c, (channel, name) in enumerate(zip(extreme.stack[-1], names)):
+            ax = fig.add_subplot(cells[c // columns, c % columns])
+            ax.imshow(channel, cmap=ListedColormap([(0, 0, 0), PALETTE[c] / 255]), vmin=0, vmax=1,
+                      interpolation="nearest")
+            ax.set_title(name, fontsize=6)
+            _no_ticks(ax)
+        _q_bars(fig.add_subplot(grid[r, 2]), rec, extreme.q, extreme.action)
+    return fig
 
 
 def _value_trace(rec: Recording, out: Path) -> list[Path]:
@@ -251,29 +311,56 @@ def _tsne(rec: Recording, out: Path) -> list[Path]:
 
 
 def _saliency(rec: Recording, policy: Policy, out: Path) -> list[Path]:
-    fig = _figure(8, 4.2)
+    """The saliency of the two extreme states, over the newest 84x84 frame (Atari: blurred spots)
+    or over the rendered screen (MinAtar: occluded cells, `perturbation_saliency` picks by the stack)."""
+    minatar = is_minatar(rec.game)
+    fig = _figure(9.5, 4.4) if minatar else _figure(8, 4.2)  # MinAtar's: room for the colour bars
     axes = fig.subplots(1, 2)
     data = {}
     for ax, (label, extreme) in zip(axes, (("highest", rec.highest), ("lowest", rec.lowest))):
         scores = perturbation_saliency(policy.network, extreme.stack, policy.device)
-        ax.imshow(extreme.stack[-1], cmap="gray", vmin=0, vmax=255)
-        size = extreme.stack.shape[-1]
-        ax.imshow(scores, cmap="inferno", alpha=0.55, extent=(0, size, size, 0), interpolation="bilinear")
+        if minatar:
+            _occlusion_panel(fig, ax, extreme.stack[-1], scores)
+            entry = {"method": "occlusion", "scores": scores.tolist()}  # scores[i][j]: cell (row i, column j)
+        else:
+            ax.imshow(extreme.stack[-1], cmap="gray", vmin=0, vmax=255)
+            size = extreme.stack.shape[-1]
+            ax.imshow(scores, cmap="inferno", alpha=0.55, extent=(0, size, size, 0), interpolation="bilinear")
+            entry = {"stride_pixels": size // len(scores), "scores": scores.tolist()}
         ax.set_title(f"{label} max-Q state (episode {extreme.episode + 1}, step {extreme.step})", fontsize=8)
-        ax.set_xticks([])
-        ax.set_yticks([])
-        data[label] = {"episode": extreme.episode, "step": extreme.step, "stride_pixels": size // len(scores),
-                       "scores": scores.tolist()}
-    fig.suptitle("where the network looks: perturbation saliency on the newest 84x84 frame "
-                 "(Greydanus et al. 2018; bright: blurring there changes Q most)", fontsize=8)
+        _no_ticks(ax)
+        data[label] = {"episode": extreme.episode, "step": extreme.step, **entry}
+    if minatar:
+        fig.suptitle("where the network looks: occlusion saliency over the 10x10 grid (every channel of a cell "
+                     "set to 0; bright ground: clearing that cell changes Q most;\nthe square inside a cell: "
+                     "what it holds, in the screen's colours; an empty cell scores 0)", fontsize=8)
+    else:
+        fig.suptitle("where the network looks: perturbation saliency on the newest 84x84 frame "
+                     "(Greydanus et al. 2018; bright: blurring there changes Q most)", fontsize=8)
     figure = _save(fig, out / "saliency.png")
     path = out / "saliency.json"
     write_text(path, json.dumps(data) + "\n")
     return [figure, path]
 
 
+def _occlusion_panel(fig, ax, state: np.ndarray, scores: np.ndarray) -> None:
+    """MinAtar's saliency over its screen: each cell's score as its ground (inferno, with a colour
+    bar), and what the cell holds as a square in its middle, coloured as `render` colours it (the
+    screen's own colours laid over the heat map would mix with it)."""
+    height, width = scores.shape
+    heat = ax.imshow(scores, cmap="inferno", vmin=0, extent=(0, width, height, 0), interpolation="nearest")
+    cell = CELL_PIXELS
+    inner = np.zeros((cell, cell), dtype=np.uint8)
+    inner[cell // 4:cell - cell // 4, cell // 4:cell - cell // 4] = 255
+    alpha = np.kron(state.any(axis=0).astype(np.uint8), inner)
+    objects = np.dstack([render(state, cell), alpha])
+    ax.imshow(objects, extent=(0, width, height, 0), interpolation="nearest")
+    fig.colorbar(heat, ax=ax, shrink=0.8).set_label("0.5 ||Q(s) - Q(s')||²", fontsize=7)
+
+
 def _video(rec: Recording, path: Path) -> Path:
-    """The first episode: the screen (scaled 2x) with every action's Q as a bar beside it."""
+    """The first episode: the screen (scaled 2x) with every action's Q as a bar beside it, at
+    `video_fps` agent steps a second."""
     import imageio.v2 as imageio
 
     first = np.array(rec.episode) == 0
@@ -298,7 +385,7 @@ def _video(rec: Recording, path: Path) -> Path:
 
     partial = path.with_name(f".{path.stem}.partial{path.suffix}")  # ffmpeg picks the format by the suffix
     try:
-        with imageio.get_writer(partial, format="FFMPEG", fps=FPS, codec="libx264", quality=7,
+        with imageio.get_writer(partial, format="FFMPEG", fps=video_fps(rec.game), codec="libx264", quality=7,
                                 macro_block_size=2, ffmpeg_log_level="error") as writer:
             for frame in frames():
                 writer.append_data(frame)

@@ -1,6 +1,10 @@
 """Recording an inspection: the evaluation episodes `eval` plays, with the actions `eval` chooses,
 and at every agent step the Q of every action, the last hidden layer, the action, the reward and
-the screen; the steps of the highest and the lowest max-Q kept whole (the frames and the screen)."""
+the screen; the steps of the highest and the lowest max-Q kept whole (the frames and the screen).
+
+The screen is what a person sees: on Atari, the full-colour screen of a second emulator
+(`ScreenTwin`) played in lockstep; on the toy game, its newest frame in grey; on MinAtar, which has
+no screen, its state drawn in colour by `envs.minatar.render` (one colour per channel, 160x160)."""
 
 from __future__ import annotations
 
@@ -10,7 +14,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from atari_dqn.config import is_minatar
 from atari_dqn.envs.ale import PROTOCOLS, ScreenTwin, action_names, make_env
+from atari_dqn.envs.minatar import render
 from atari_dqn.runs.evaluate import EpisodeStreams, choose_actions, episode_seed
 from atari_dqn.runs.policy import Policy
 from atari_dqn.runs.progress import sigint_deferred
@@ -24,7 +30,7 @@ class Extreme:
     step: int
     q: np.ndarray
     action: int
-    stack: np.ndarray  # (history, 84, 84) uint8, what the network saw
+    stack: np.ndarray  # what the network saw: (history, 84, 84) uint8, or MinAtar's (1, C, 10, 10) of 0/1
     screen: np.ndarray  # (H, W, 3) uint8, what a person saw
 
     @property
@@ -80,6 +86,11 @@ def _screen_of(stack: np.ndarray) -> np.ndarray:
     return np.repeat(stack[-1][:, :, None], 3, axis=2)
 
 
+def _minatar_screen_of(stack: np.ndarray) -> np.ndarray:
+    """MinAtar has no screen: its state (the stack's one entry, C channels) drawn in colour."""
+    return render(stack[-1])
+
+
 def record(policy: Policy, *, episodes: int, epsilon: float | None = None, seed: int = 0,
            protocol: str | None = None, on_episode: Callable[[int, float, int], None] | None = None
            ) -> Recording:
@@ -101,7 +112,9 @@ def record(policy: Policy, *, episodes: int, epsilon: float | None = None, seed:
     proto = PROTOCOLS[protocol or config.protocol]
     epsilon = config.eval_epsilon if epsilon is None else epsilon
     env = make_env(config, 1, evaluation=True, protocol=proto.name)
-    twin = None if config.game == "catch" else ScreenTwin(config, proto)
+    minatar = is_minatar(config.game)
+    twin = None if config.game == "catch" or minatar else ScreenTwin(config, proto)
+    screen_of = _minatar_screen_of if minatar else _screen_of  # the screen of the observation, without a twin
     rec = Recording(config.game, action_names(config.game, config.minatar_minimal_actions), proto.name, epsilon)
     was_training = network.training
     network.eval()  # as `evaluate` plays it
@@ -111,7 +124,7 @@ def record(policy: Policy, *, episodes: int, epsilon: float | None = None, seed:
             seed_of_episode = episode_seed(seed, index)
             streams = [EpisodeStreams(seed, index, policy.device)]  # eval's episode `index`, draw for draw
             obs, _ = env.reset(np.array([seed_of_episode]))
-            screen = twin.reset(seed_of_episode) if twin else _screen_of(obs[0])
+            screen = twin.reset(seed_of_episode) if twin else screen_of(obs[0])
             score, t = 0.0, 0
             while True:
                 held.restore()
@@ -127,7 +140,7 @@ def record(policy: Policy, *, episodes: int, epsilon: float | None = None, seed:
                 if index == 0:
                     rec.first_screens.append(screen)
                 obs, reward, terminated, truncated, _ = env.step(np.array([action]))
-                screen = twin.step(action) if twin else _screen_of(obs[0])
+                screen = twin.step(action) if twin else screen_of(obs[0])
                 rec.episode.append(index)
                 rec.step.append(t)
                 rec.q.append(q)
