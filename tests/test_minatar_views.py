@@ -98,6 +98,23 @@ def test_occlusion_saliency_scores_each_cell_by_what_clearing_it_does_to_q():
     assert (scores[empty] == 0).all() and (scores[~empty] > 0).all()
 
 
+class RoundsByRow(Linear):
+    """A linear network whose rounding differs from row to row of a batch (as a batched matrix
+    product's may, by 1e-7 here): an unoccluded row is then not bit-equal to s."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return super().forward(x) + 1e-7 * torch.arange(len(x), dtype=torch.float32)[:, None]
+
+
+def test_occlusion_saliency_is_exactly_zero_on_an_empty_cell_whatever_the_rounding():
+    state = np.zeros((1, 4, 10, 10), dtype=np.uint8)
+    state[0, 1, 4, 4] = 1
+    weights = torch.ones(6, 400)
+    scores = occlusion_saliency(RoundsByRow(weights), state, torch.device("cpu"))
+    assert scores[4, 4] == pytest.approx(0.5 * 6, rel=1e-5)
+    assert np.count_nonzero(scores) == 1
+
+
 def test_occlusion_saliency_of_a_real_network_is_zero_exactly_on_empty_cells():
     from atari_dqn.learning.networks import build_network
 
@@ -183,3 +200,19 @@ def test_the_minatar_video_shows_the_first_episode_at_ten_steps_a_second(inspect
     assert reader.count_frames() == sum(r["episode"] == "0" for r in steps)
     frame = reader.get_data(0)
     assert frame.shape[0] == 432 and frame.shape[1] == 2 * 10 * CELL_PIXELS + 256
+
+
+def test_the_minatar_extremes_figure_shows_each_channel_by_name():
+    from atari_dqn.views.inspection import _minatar_extreme_rows
+    from atari_dqn.views.recording import Extreme, Recording
+
+    state = np.zeros((1, 4, 10, 10), dtype=np.uint8)
+    state[0, 1, 5, 5] = 1
+    rec = Recording("minatar/breakout", ["NOOP", "LEFT", "UP", "RIGHT", "DOWN", "FIRE"], "minatar", 0.0)
+    rec.highest = Extreme(0, 3, np.arange(6.0), 2, state, render(state[0]))
+    rec.lowest = Extreme(0, 7, -np.arange(6.0), 0, state, render(state[0]))
+    fig = _minatar_extreme_rows(rec)
+    titles = [ax.get_title() for ax in fig.axes]
+    assert all(titles.count(name) == 2 for name in ("paddle", "ball", "trail", "brick"))
+    ball = next(ax for ax in fig.axes if ax.get_title() == "ball").get_images()[0].get_array()
+    assert ball.shape == (10, 10) and ball[5, 5] == 1 and ball.sum() == 1  # the network's 10x10 channel itself
