@@ -470,10 +470,17 @@ def test_games_lists_the_games(capsys):
     assert main(["games"]) == 0
     out, err = capsys.readouterr()
     assert err == ""
-    rows = {line.split()[1]: line.split()[0] for line in out.splitlines()}
+    lines = out.splitlines()
+    headings = [line for line in lines if line.endswith(":") or line.startswith(("Atari", "MinAtar ("))]
+    assert [h.split()[0] for h in headings] == ["Atari", "MinAtar", "built"]
+    rows = {line.split()[1]: line.split()[0] for line in lines if line.strip() and line not in headings}
     assert rows["demon_attack"] == "DemonAttack"
     assert rows["pong"] == "Pong"
     assert rows["catch"] == "Catch"
+    assert {game: rows[game] for game in rows if game.startswith("minatar/")} == {
+        "minatar/asterix": "MinAtar-Asterix", "minatar/breakout": "MinAtar-Breakout",
+        "minatar/freeway": "MinAtar-Freeway", "minatar/seaquest": "MinAtar-Seaquest",
+        "minatar/space_invaders": "MinAtar-SpaceInvaders"}
     assert len(rows) > 50
 
 

@@ -34,7 +34,7 @@ def play(env: MinAtarVectorEnv, seeds, actions: np.ndarray):
 def test_each_game_is_k_uint8_states_of_its_channels_with_six_actions(game):
     env = MinAtarVectorEnv(game, 3)
     obs, info = env.reset(0)
-    assert obs.shape == (3, CHANNELS[game], 10, 10) and obs.dtype == np.uint8 and set(np.unique(obs)) <= {0, 1}
+    assert obs.shape == (3, 1, CHANNELS[game], 10, 10) and obs.dtype == np.uint8 and set(np.unique(obs)) <= {0, 1}
     assert env.num_actions == 6 and info["lives"].tolist() == [1, 1, 1]
     minimal = MinAtarVectorEnv(game, 1, minimal_actions=True)
     assert 0 < minimal.num_actions <= 6 and minimal.action_set[0] == 0
