@@ -184,7 +184,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("agents", help="list the agents (presets): each one's paper and what differs from nature")
 
     p = sub.add_parser("bench", help="measure speed and memory on this machine")
-    p.add_argument("--game", default="DemonAttack", help="the game whose env is timed (default DemonAttack)")
+    p.add_argument("--game", help="the game whose env is timed (default: the agent's, DemonAttack; MinAtar/Breakout "
+                                  "for MinAtar agents)")
     p.add_argument("--envs", type=_positive_count, help="K environments (default: the nature preset's, 4)")
     p.add_argument("--agent", "--preset", dest="preset", metavar="AGENT", default="nature",
                    help="the agent whose update, sampler and replay memory are measured (default nature)")

@@ -279,10 +279,12 @@ def cmd_agents(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
+    from atari_dqn.config import make_config
     from atari_dqn.envs.games import normalize_game
     from atari_dqn.runs.bench import format_report, run_bench
 
-    report = run_bench(normalize_game(args.game), device=device(args.device), num_envs=args.envs,
+    game = normalize_game(args.game) if args.game is not None else make_config(args.preset).game
+    report = run_bench(game, device=device(args.device), num_envs=args.envs,
                        seconds=args.seconds, preset=args.preset,
                        log=lambda line: print(line, file=sys.stderr, flush=True))  # stdout: the report alone
     print(json.dumps(report, indent=2) if args.json else format_report(report))

@@ -11,6 +11,11 @@ update_period_steps / period_updates (4 for Nature DQN, 1 for DER):
   stepping entirely while the learner updates; `loop_efficiency_overlap` is the loop over it.
 
 Acting and sampling are in neither bound, so a loop can only approach them.
+
+The update is also set against its floor, `update_floor_us`: the same networks' bare work in the
+same process (the online network's forward and backward on the minibatch's states, the target
+network's forward on the next states, one optimizer step), with no target rule, loss or
+bookkeeping; `update_over_floor` is the update's time over it.
 """
 
 from __future__ import annotations
@@ -59,13 +64,44 @@ def _random_replay(config: Config, capacity: int, fill_steps: int, rng: np.rando
     replay = make_replay(config.replace(replay_capacity_steps=capacity, replay_start_steps=min(
         capacity, config.replay_start_steps), batch_size=min(config.batch_size, capacity)), config.num_envs)
     streams = np.arange(config.num_envs)
-    frames = rng.integers(0, 256, size=(64, config.num_envs, 84, 84), dtype=np.uint8)
+    frames = _random_frames(config, rng, (64, config.num_envs))
     replay.add_first(streams, np.repeat(frames[0][:, None], config.history_frames, axis=1))
     zeros = np.zeros(config.num_envs, dtype=bool)
     for t in range(fill_steps // config.num_envs):
         replay.add_step(streams, rng.integers(0, 6, config.num_envs), rng.random(config.num_envs, dtype=np.float32),
                         zeros, zeros, frames[t % 64])
     return replay
+
+
+def _random_frames(config: Config, rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
+    """Random frames of the config's game: 84x84 pixels in [0, 255], or MinAtar's 0/1 channels (a tenth on)."""
+    if len(config.frame_shape) == 3:
+        return (rng.random((*shape, *config.frame_shape)) < 0.1).astype(np.uint8)
+    return rng.integers(0, 256, size=(*shape, *config.frame_shape), dtype=np.uint8)
+
+
+def update_floor_us(agent: Agent, batch: Any, seconds: float, sync: Callable[[], None] | None = None) -> float:
+    """Microseconds of the networks' bare work in one update: the online forward and backward on
+    the states, the target's forward on the next states, one optimizer step; no target rule, loss
+    or bookkeeping (a copy of the optimizer, so the agent's own state is untouched)."""
+    import copy
+
+    online, target = copy.deepcopy(agent.online), agent.target
+    optimizer = type(agent.optimizer)(online.parameters(), **{k: v for k, v in agent.optimizer.defaults.items()
+                                                                if k not in ("differentiable",)})
+    states = torch.as_tensor(batch.states, device=agent.device)
+    next_states = torch.as_tensor(batch.next_states, device=agent.device)
+
+    def bare() -> int:
+        with torch.no_grad():
+            target.outputs(next_states)
+        loss = online.outputs(states).mean()
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        return 1
+
+    return 1e6 / _rate(bare, seconds, warmup=8, sync=sync)
 
 
 def _sampler_us(config: Config, slots: int, rng: np.random.Generator, seconds: float) -> float:
@@ -162,6 +198,10 @@ def run_bench(game: str, *, device: torch.device, num_envs: int | None = None, s
     say(f"  measuring gradient updates: one minibatch of {BENCH_BATCH}, {report['precision']}")
     sync = torch.cuda.synchronize if device.type == "cuda" else None
     report["updates_per_s"] = _rate(lambda: (agent.learn(batch), 1)[1], seconds, warmup=8, sync=sync)
+    report["update_us"] = 1e6 / report["updates_per_s"]
+    say("  measuring the update's floor: the same networks' bare forward, backward and optimizer step")
+    report["update_floor_us"] = update_floor_us(agent, batch, seconds / 2, sync)
+    report["update_over_floor"] = report["update_us"] / report["update_floor_us"]
     if agent.capture:  # a CUDA device: was the update replayed as one CUDA graph?
         report["update_captured"] = agent.captured
     if agent.online.bf16:  # the same update in float32, for the speed-up ratio within this run
@@ -197,7 +237,7 @@ def format_report(report: dict[str, Any]) -> str:
     lines = []
     for key, value in report.items():
         text = f"{value:,.1f}" if isinstance(value, float) else str(value)
-        if key.startswith("loop_efficiency"):
+        if key.startswith("loop_efficiency") or key == "update_over_floor":
             text = f"{value:.2f}"
         elif key == "sampler_share_of_update":
             text = f"{value:.1%}"
