@@ -35,7 +35,7 @@ tensorboard: install
 	$(BIN)/tensorboard --logdir $(dir $(RUN))
 
 # `make test` stays under 15 minutes on 2 cores (CI runs it); `make test-learning` runs each
-# successor agent learning Catch to DQN's bar. Both run one single-threaded pytest worker per
+# successor agent learning Catch to DQN's bar, and minatar-dqn learning MinAtar Breakout. Both run one single-threaded pytest worker per
 # core: on 2 cores two one-thread processes do 1.7x the work of one two-thread process.
 TEST_WORKERS ?= auto
 test: install

@@ -262,3 +262,16 @@ def test_every_minatar_agent_trains_resumes_and_evaluates(tmp_path, cpu, agent):
     assert len(result.scores) == 2 and all(np.isfinite(result.scores))
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["protocol"]["name"] == "minatar"
+
+
+@pytest.mark.learning
+def test_minatar_dqn_learns_breakout(tmp_path, cpu):
+    """Young & Tian's DQN on MinAtar Breakout: the mean of the last 100 training episodes at 100K
+    frames (2% of the paper's run) is well above random play's 0.49. Measured here: seed 0 reaches
+    3.4 at 100K frames (5.1 at 150K, 6.1 at 200K; the published curve levels off near 10 by 1M)."""
+    config = make_config("minatar-dqn", {"total_frames": 100_000, "eval_period_frames": 0,
+                                         "checkpoint_period_frames": 10**9})
+    Trainer(config, tmp_path / "run", cpu, progress=False, tensorboard=False).run()
+    with open(tmp_path / "run" / "episodes.csv", newline="") as f:
+        scores = [float(r["score"]) for r in csv.DictReader(f)][-100:]
+    assert len(scores) == 100 and np.mean(scores) >= 1.5, np.mean(scores)

@@ -292,3 +292,22 @@ def test_stopping_the_driver_checkpoints_the_running_run_and_the_same_command_fi
     attempts = [json.loads(line) for line in (run_dir / sweep.ATTEMPTS_FILE).read_text().splitlines()]
     assert attempts[-1]["resumed_from_frames"] == stopped_at
     assert json.loads((run_dir / sweep.DONE_FILE).read_text())["frames"] == 12_000
+
+
+def test_a_train_csv_with_its_header_alone_has_no_last_row(tmp_path):
+    """A run stopped before its first log row (a short MinAtar run, say) has train.csv's header alone,
+    written by the csv module with \\r\\n line ends: no row, not the header read as one."""
+    import csv as csv_module
+
+    from atari_dqn.runs import rundir
+    from atari_dqn.sweep import task
+
+    path = rundir.log_path(tmp_path, "train")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="") as f:
+        csv_module.writer(f).writerow(["frames", "steps", "frames_per_s"])
+    assert task._last_row(tmp_path) is None and task._last_logged_frames(tmp_path) == 0
+    with open(path, "a", newline="") as f:
+        csv_module.writer(f).writerow([1200, 300, 55.5])
+    assert task._last_row(tmp_path) == {"frames": "1200", "steps": "300", "frames_per_s": "55.5"}
+    assert task._last_logged_frames(tmp_path) == 1200

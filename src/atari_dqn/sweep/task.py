@@ -37,7 +37,7 @@ def _last_row(run_dir: Path) -> dict[str, str] | None:
     except OSError:
         return None
     # the first piece may begin mid-line, and the last follows the last newline (a row being written)
-    rows = [line for line in pieces[1 if start else 0:-1] if line.strip()]
+    rows = [line.strip() for line in pieces[1 if start else 0:-1] if line.strip()]  # csv writes \r\n
     values = rows[-1].split(",") if rows else []
     if len(values) != len(header) or values == header:
         return None
