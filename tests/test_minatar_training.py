@@ -275,3 +275,35 @@ def test_minatar_dqn_learns_breakout(tmp_path, cpu):
     with open(tmp_path / "run" / "episodes.csv", newline="") as f:
         scores = [float(r["score"]) for r in csv.DictReader(f)][-100:]
     assert len(scores) == 100 and np.mean(scores) >= 1.5, np.mean(scores)
+
+
+def test_plot_and_report_set_minatar_runs_against_the_published_returns(tmp_path, cpu):
+    from atari_dqn.runs.rundata import load_run
+    from atari_dqn.views.report import write_report
+
+    for seed in (0, 1):
+        Trainer(small("minatar-dqn", total_frames=700, replay_start_steps=200, seed=seed), tmp_path / f"s{seed}", cpu,
+                progress=False, tensorboard=False).run()
+    runs = [load_run(tmp_path / f"s{seed}") for seed in (0, 1)]
+    page = write_report(runs, tmp_path / "report", warn=lambda message: None).read_text()
+    returns = []
+    for run in runs:
+        scores = run.episodes["score"][-100:]
+        returns.append(float(np.mean(scores)))
+    mean, error = np.mean(returns), np.std(returns, ddof=1) / np.sqrt(2)
+    assert "MinAtar: run against paper" in page and "≈10" in page and "Training return against the paper" in page
+    assert f"{mean:.2f} ± {error:.2f}" in page  # the seeds' mean and standard error, per game and agent
+    assert "human-normalized" not in page.split("MinAtar: run against paper")[1].split("</table>")[0]
+    curves = json.loads((tmp_path / "report" / "curves" / "MinAtar-Breakout-curves.json").read_text())
+    assert curves["references"] == {"Young & Tian 2019 DQN at 5M frames": 10.0,
+                                    "Young & Tian 2019 DQN without replay at 5M frames": 4.2,
+                                    "uniform random actions": 0.49}
+
+
+def test_eval_compares_with_the_published_training_return_and_says_it_is_one():
+    from atari_dqn.envs.scores import comparison, comparison_lines
+
+    c = comparison(3.0, "minatar/freeway")
+    assert (c["random"], c["published"]["value"], c["published"]["seeds"]) == (0.15, 50.0, 30)
+    lines = comparison_lines(3.0, "minatar/freeway")
+    assert lines[0] == "MinAtar-Freeway: mean score 3.0" and "training return" in lines[-1]

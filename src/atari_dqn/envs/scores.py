@@ -240,18 +240,22 @@ def minatar_comparison_lines(c: dict[str, Any]) -> list[str]:
             f"({c['note']})"]
 
 
-def minatar_table(results: dict[str, dict[str, list[float]]], frames: dict[str, int] | None = None) -> str:
+def minatar_table(results: dict[str, dict[str, list[float]]],
+                  frames: dict[tuple[str, str], int] | None = None) -> str:
     """A markdown table of MinAtar training returns: per game, each agent's mean over its seeds with the
-    standard error (results: game -> agent -> one final training return per seed), beside random play
-    and Young & Tian's published DQN."""
+    standard error (results: game -> agent -> one final training return per seed), where they were read
+    (frames: (game, agent) -> the fewest frames its seeds reached), beside random play and Young &
+    Tian's published DQN."""
     lines = ["| game | random | " + MINATAR_AGENT_LABELS["dqn"] + " (5M frames, 30 seeds) | agent | seeds | "
-             "training return (mean ± s.e.) |", "| --- | ---: | ---: | --- | ---: | ---: |"]
+             "frames | training return (mean ± s.e.) |", "| --- | ---: | ---: | --- | ---: | ---: | ---: |"]
     for game in sorted(results):
         dqn, random = minatar_reference(game, "dqn"), minatar_reference(game, "random")
         for agent, values in sorted(results[game].items()):
             mean = statistics.fmean(values)
             error = statistics.stdev(values) / len(values) ** 0.5 if len(values) > 1 else float("nan")
             spread = f"{mean:.2f} ± {error:.2f}" if len(values) > 1 else f"{mean:.2f}"
+            at = (frames or {}).get((game, agent))
             lines.append(f"| {display_name(game)} | {_num(random.value) if random else ''} | "
-                         f"{'≈' + _num(dqn.value) if dqn else ''} | {agent} | {len(values)} | {spread} |")
+                         f"{'≈' + _num(dqn.value) if dqn else ''} | {agent} | {len(values)} | "
+                         f"{'' if at is None else f'{at:,}'} | {spread} |")
     return "\n".join(lines) + "\n"

@@ -319,28 +319,35 @@ def _inspect_views(run: RunData, out: Path, slug: str) -> str:
     return "".join(parts)
 
 
-def minatar_results(runs: list[RunData]) -> dict[str, dict[str, list[float]]]:
-    """Each MinAtar run's training return at its paper's frame count, by game and agent (runs
-    with no ended episode left out)."""
+def minatar_results(runs: list[RunData]) -> tuple[dict[str, dict[str, list[float]]], dict[tuple[str, str], int]]:
+    """Each MinAtar run's training return at its paper's frame count (or its end, before it), by
+    game and agent (runs with no ended episode left out); and the fewest frames each game and
+    agent's runs were read at."""
     results: dict[str, dict[str, list[float]]] = {}
+    frames: dict[tuple[str, str], int] = {}
     for run in runs:
         if not is_minatar(run.config.game):
             continue
-        at = training_return(run.episodes["frames"], run.episodes["score"], published_frames(run))
+        limit = published_frames(run)
+        at = training_return(run.episodes["frames"], run.episodes["score"], limit)
         if at is not None:
-            results.setdefault(run.config.game, {}).setdefault(run.config.preset, []).append(at[0])
-    return results
+            key = (run.config.game, run.config.preset)
+            results.setdefault(key[0], {}).setdefault(key[1], []).append(at[0])
+            reached = min(limit, int(np.nanmax(run.episodes["frames"])))
+            frames[key] = min(frames.get(key, reached), reached)
+    return results, frames
 
 
 def _aggregate_section(summaries: list[RunSummary]) -> str:
-    minatar = minatar_results([s.run for s in summaries])
+    minatar, frames = minatar_results([s.run for s in summaries])
     table = ""
     if minatar:
         header, _, *rows = [[cell.strip() for cell in line.strip("|").split("|")]
-                            for line in minatar_table(minatar).splitlines()]
+                            for line in minatar_table(minatar, frames).splitlines()]
         table = ("<h2>MinAtar: run against paper</h2>" + _table(rows, header) +
                  "<p class=note>Training returns (the mean of the last 100 training episodes) at each agent's "
-                 "paper's frame count; ± the standard error over seeds. Young & Tian's values are read from "
+                 "paper's frame count, or where its runs stand before it (the frames column); ± the standard "
+                 "error over seeds. Young & Tian's values are read from "
                  "their figure (about ±5%).</p>")
     summaries = [s for s in summaries if not is_minatar(s.run.config.game)]
     if not summaries:
