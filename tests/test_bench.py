@@ -67,3 +67,16 @@ def test_bench_of_the_prioritized_agent_prices_its_sampler(capsys):
     assert report["sampler_share_of_update"] == pytest.approx(report["sampler_us"] * report["updates_per_s"] / 1e6)
     assert report["sampler_share_of_update"] < 0.10
     assert main(["bench", "--agent", "nosuch", "--seconds", "0.1"]) == 2
+
+
+def test_bench_of_a_minatar_agent_times_its_own_game_and_sets_the_update_against_its_floor(capsys):
+    pytest.importorskip("minatar", reason="minatar is installed by `make test` (the test extra)")
+    assert main(["bench", "--agent", "minatar-dqn", "--seconds", "0.2", "--device", "cpu", "--json"]) == 0
+    out, err = capsys.readouterr()
+    report = json.loads(out)
+    assert err.splitlines()[0] == "bench: the minatar-dqn agent on minatar/breakout, 1 env, cpu; about 0.2 s a measurement"
+    assert report["replay_bytes_per_transition"] == pytest.approx(4 * 10 * 10 + 8 + 8 / 100_000)  # each state once, bytes
+    assert report["train_frames_per_s"] == pytest.approx(report["train_steps_per_s"])  # a frame is an agent step
+    assert report["update_us"] == pytest.approx(1e6 / report["updates_per_s"])
+    assert report["update_floor_us"] > 0
+    assert report["update_over_floor"] == pytest.approx(report["update_us"] / report["update_floor_us"])

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from atari_dqn.config import AGENT_SUMMARIES, PRESETS, is_minatar, make_config
+from atari_dqn.envs.ale import PROTOCOLS
 from atari_dqn.envs.games import display_name
 from atari_dqn.envs.scores import human_normalized, minatar_reference, minatar_table, reference_scores
 from atari_dqn.files import write_text
@@ -204,7 +205,8 @@ def _minatar_deviations(run: RunData) -> list[str]:
         out.append(f"trained for {c.total_frames:,} frames of the paper's {paper.total_frames:,}")
     out.append("each episode starts with MinAtar's sticky last action 0 (its own reset keeps the previous "
                "episode's), so that an episode follows from its seed and actions (exact resume)")
-    out.append(f"evaluation episodes are capped at {100_000:,} frames (the papers evaluate none; training has no cap)")
+    cap = PROTOCOLS["minatar"].eval_max_episode_frames
+    out.append(f"evaluation episodes are capped at {cap:,} frames (the papers evaluate none; training has no cap)")
     out.append("the convolution's features are flattened position-major (as Dopamine's networks do), not "
                "filter-major as torch's: the same function up to an ordering of the next layer's inputs")
     return out
