@@ -61,12 +61,24 @@ def test_a_misspelt_minatar_game_is_one_line_with_the_closest(typed, message):
     ("minatar-dqn", {"game": "pong"}, "pong is not a MinAtar game"),
     ("minatar-dqn", {"torso": "nature"}, "torso nature reads 84x84 frames"),
     ("minatar-dqn", {"history_frames": 4}, "history_frames=4: a MinAtar game is played with history_frames=1"),
-    ("revisiting-rainbow", {"td_loss": "mse"}, "td_loss=mse is the loss of one-Q heads"),
 ])
 def test_an_agent_of_the_other_family_is_refused_in_one_line(agent, overrides, message):
     with pytest.raises(UserError, match=message) as error:
         make_config(agent, overrides)
     assert "\n" not in str(error.value)
+
+
+@pytest.mark.parametrize("component", [{"double": True}, {"dueling": True}, {"replay": "prioritized"}, {"n_step": 3},
+                                       {"noisy": True, "epsilon_start": 0.0, "epsilon_end": 0.0},
+                                       {"distribution": "c51"}])
+def test_each_rainbow_component_is_one_set_on_revisiting_dqn(component):
+    c = make_config("revisiting-dqn", component)
+    assert all(getattr(c, key) == value for key, value in component.items())
+    if "distribution" in component:  # the paper's support, from the preset
+        assert (c.c51_atoms, c.c51_v_min, c.c51_v_max) == (51, -100.0, 100.0)
+    if "replay" in component:  # Dopamine's prioritized replay
+        assert (c.priority_alpha, c.priority_beta_start, c.priority_beta_end) == (0.5, 0.5, 0.5)
+    assert c.warnings() == []
 
 
 def test_the_minatar_dqn_preset_is_young_and_tian_s_table():
@@ -307,3 +319,13 @@ def test_eval_compares_with_the_published_training_return_and_says_it_is_one():
     assert (c["random"], c["published"]["value"], c["published"]["seeds"]) == (0.15, 50.0, 30)
     lines = comparison_lines(3.0, "minatar/freeway")
     assert lines[0] == "MinAtar-Freeway: mean score 3.0" and "training return" in lines[-1]
+
+
+def test_td_loss_mse_is_the_squared_td_error_and_huber_the_default():
+    from atari_dqn.learning.values import make_value
+
+    predicted, targets = torch.tensor([[0.0], [1.0], [5.0]]), torch.tensor([[0.5], [-2.0], [5.0]])
+    mse = make_value(make_config("revisiting-dqn")).loss(predicted, targets)
+    huber = make_value(make_config("minatar-dqn")).loss(predicted, targets)
+    assert mse.tolist() == [0.25, 9.0, 0.0]  # (y - Q)^2, Dopamine's mse_loss (no 1/2)
+    assert huber.tolist() == [0.125, 2.5, 0.0]

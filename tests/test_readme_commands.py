@@ -77,7 +77,8 @@ class Session:
 
             parsed = build_parser().parse_args(args)
             games = sweep.suite_games(parsed.suite) if parsed.suite else parsed.games.split(",")
-            specs = sweep.plan(self.cwd / parsed.out, games, parsed.agents.split(","), sweep.parse_seeds(parsed.seeds),
+            agents = (parsed.agents or sweep.default_agents(parsed.suite)).split(",")
+            specs = sweep.plan(self.cwd / parsed.out, games, agents, sweep.parse_seeds(parsed.seeds),
                                frames=parsed.frames, overrides=parse_overrides(parsed.overrides), suite=parsed.suite)
             assert specs, args
             self.log.append(f"atari-dqn {shlex.join(args)} -> planned {len(specs)} runs (not run)")

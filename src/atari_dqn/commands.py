@@ -239,7 +239,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         games = sweep.suite_games(args.suite) if args.suite else [g for g in args.games.split(",") if g.strip()]
         run_device = args.device or ("cuda" if args.gpus_per_run > 0 else "cpu")
         out = args.out
-        agents = args.agents or ("minatar-dqn" if args.suite == "minatar" else "nature")
+        agents = args.agents or sweep.default_agents(args.suite)
         specs = sweep.plan(out, games, [a.strip() for a in agents.split(",") if a.strip()],
                            sweep.parse_seeds(args.seeds), frames=args.frames,
                            overrides=parse_overrides(args.overrides), device=run_device, suite=args.suite)

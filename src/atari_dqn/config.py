@@ -114,7 +114,8 @@ class Config:
                            "layer reads the torso (Revisiting Rainbow's MinAtar networks)", min=0, max=65_536)
     max_grad_norm: float = _f(0.0, "clip the gradient to this global L2 norm before each step (0: no clipping)", min=0.0)
     td_loss: str = _f("huber", "the loss of one-Q heads (distribution none): Huber (Nature) or the squared error "
-                      "(Dopamine's DQN, as Revisiting Rainbow runs it)", choices=("huber", "mse"))
+                      "(Dopamine's DQN, as Revisiting Rainbow runs it); a distributional head has its own loss",
+                      choices=("huber", "mse"))
     loss_reduction: str = _f("sum", "the minibatch's loss: summed (DeepMind's DQN code) or averaged (the Adam "
                              "agents' papers, whose Adam epsilon assumes it)", choices=("sum", "mean"))
 
@@ -214,9 +215,6 @@ class Config:
                             "layer's bias carries noise of its own)")
         if not self.c51_v_min < self.c51_v_max:
             raise UserError(f"c51_v_min ({self.c51_v_min}) must be below c51_v_max ({self.c51_v_max})")
-        if self.td_loss != "huber" and self.distribution != "none":
-            raise UserError(f"td_loss={self.td_loss} is the loss of one-Q heads; distribution={self.distribution} "
-                            f"has its own")
         self._check_game_family()
         need = min_slots_per_stream(self.history_frames, self.n_step)
         if self.replay_capacity_steps // self.num_envs < need:

@@ -13,7 +13,8 @@ prioritized replay and bf16 combine with any of them unchanged:
   (B, M) against the targets; the agent weights and reduces it;
 - `priorities(losses, predicted, targets)`: each sample's new priority for prioritized replay.
 
-    none  (Mnih et al. 2015)       one number per action; Huber loss on y - Q; priority |y - Q|
+    none  (Mnih et al. 2015)       one number per action; Huber loss on y - Q (or its square,
+                                   td_loss=mse); priority |y - Q|
     c51   (Bellemare et al. 2017)  logits over fixed atoms z_i; cross-entropy to the target
                                    r + gamma^n z projected onto the atoms; priority the loss
     qr    (Dabney et al. 2018a)    N quantiles at the fixed fractions (2i + 1) / 2N; quantile
@@ -59,7 +60,13 @@ class ValueHead(ABC):
 
 
 class ScalarValue(ValueHead):
-    """Nature DQN: one Q per action, the Huber loss (the TD error clipped to [-1, 1] in the gradient)."""
+    """Nature DQN: one Q per action, the Huber loss (the TD error clipped to [-1, 1] in the gradient);
+    or (`td_loss="mse"`) the squared TD error (y - Q)^2, as Dopamine's DQN computes it (no 1/2)."""
+
+    def __init__(self, td_loss: str = "huber") -> None:
+        if td_loss not in ("huber", "mse"):
+            raise ValueError(f"td_loss must be huber or mse, got {td_loss!r}")
+        self.td_loss = td_loss
 
     def q(self, out: torch.Tensor) -> torch.Tensor:
         return out[..., 0]
@@ -68,6 +75,8 @@ class ScalarValue(ValueHead):
         return returns[:, None] + discounts[:, None] * next_out
 
     def loss(self, predicted: torch.Tensor, targets: torch.Tensor, taus: torch.Tensor | None = None) -> torch.Tensor:
+        if self.td_loss == "mse":
+            return (targets - predicted).square()[:, 0]
         return F.huber_loss(predicted, targets, reduction="none", delta=1.0)[:, 0]
 
     def priorities(self, losses: torch.Tensor, predicted: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
@@ -177,7 +186,7 @@ def make_value(config: Any) -> ValueHead:
     """The value head `config.distribution` names, with its settings."""
     kind = config.distribution
     if kind == "none":
-        return ScalarValue()
+        return ScalarValue(getattr(config, "td_loss", "huber"))
     if kind == "c51":
         return CategoricalValue(config.c51_atoms, config.c51_v_min, config.c51_v_max)
     if kind == "qr":

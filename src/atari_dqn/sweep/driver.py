@@ -46,6 +46,7 @@ from atari_dqn.sweep.plan import (  # noqa: F401
     ATARI5,
     SPEC_FILE,
     RunSpec,
+    default_agents,
     load_spec,
     parse_seeds,
     plan,

@@ -99,6 +99,11 @@ def suite_games(suite: str) -> list[str]:
     raise UserError(f"--suite {suite!r}: choose atari5, atari100k, atari57 or minatar")
 
 
+def default_agents(suite: str | None) -> str:
+    """The agents a sweep trains when --agents is not given: MinAtar's own DQN on its suite, else Nature DQN."""
+    return "minatar-dqn" if suite == "minatar" else "nature"
+
+
 def plan(out: Path, games: list[str], agents: list[str], seeds: list[int], *, frames: int | None = None,
          overrides: dict[str, Any] | None = None, device: str = "cpu", suite: str | None = None) -> list[RunSpec]:
     """The sweep's runs, every name and setting checked before anything starts."""
