@@ -329,3 +329,17 @@ def test_td_loss_mse_is_the_squared_td_error_and_huber_the_default():
     huber = make_value(make_config("minatar-dqn")).loss(predicted, targets)
     assert mse.tolist() == [0.25, 9.0, 0.0]  # (y - Q)^2, Dopamine's mse_loss (no 1/2)
     assert huber.tolist() == [0.125, 2.5, 0.0]
+
+
+def test_a_minatar_sweep_plans_the_five_games_with_minatar_dqn_by_default(tmp_path):
+    from atari_dqn.sweep import driver as sweep
+
+    games = sweep.suite_games("minatar")
+    assert games == ["minatar/asterix", "minatar/breakout", "minatar/freeway", "minatar/seaquest",
+                     "minatar/space_invaders"]
+    assert sweep.default_agents("minatar") == "minatar-dqn" and sweep.default_agents(None) == "nature"
+    specs = sweep.plan(tmp_path, games, ["minatar-dqn", "revisiting-dqn"], [0, 1])
+    assert len(specs) == 20 and specs[0].run_dir == "minatar-asterix-minatar-dqn-seed0"
+    assert all("/" not in spec.run_dir and spec.inside(tmp_path).run_dir.startswith(str(tmp_path)) for spec in specs)
+    with pytest.raises(UserError, match="is not a MinAtar game"):
+        sweep.plan(tmp_path, ["pong"], ["minatar-dqn"], [0])
