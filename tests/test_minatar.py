@@ -119,3 +119,45 @@ def test_without_the_extra_a_minatar_game_is_one_line_naming_the_install(monkeyp
         MinAtarVectorEnv("breakout", 1)
     message = str(error.value)
     assert "\n" not in message and "GPL" in message and "pip install 'atari-dqn[minatar]'" in message
+
+
+def test_freeway_ends_itself_after_2500_frames_and_no_other_limit_is_ours():
+    env = MinAtarVectorEnv("freeway", 1)
+    env.reset(3)
+    for t in range(1, 2_600):
+        _, _, terminated, truncated, _ = env.step(np.array([0]))
+        assert not truncated[0]
+        if terminated[0]:
+            break
+    assert t == 2_501  # 2,500 frames played, and the step that finds the time out
+
+
+def test_an_episode_cap_truncates_and_the_next_step_starts_the_next_episode():
+    env = MinAtarVectorEnv("freeway", 2, max_episode_steps=5)
+    first, _ = env.reset(0)
+    for t in range(1, 6):
+        obs, _, terminated, truncated, _ = env.step(np.array([2, 2]))
+        assert not terminated.any() and truncated.all() == (t == 5)
+    obs, reward, terminated, truncated, _ = env.step(np.array([2, 2]))  # autoreset, from the next seeds
+    assert not (terminated.any() or truncated.any()) and (reward == 0).all()
+
+
+def test_sticky_actions_and_ramping_reach_minatar_s_environment():
+    env = MinAtarVectorEnv("asterix", 2, sticky_action_prob=0.3, difficulty_ramping=False)
+    assert all(e.sticky_action_prob == 0.3 and e.env.ramping is False for e in env._envs)
+    default = MinAtarVectorEnv("seaquest", 1)
+    assert default._envs[0].sticky_action_prob == 0.1 and default._envs[0].env.ramping is True
+
+
+@pytest.mark.parametrize("game", ["breakout", "space_invaders"])
+def test_k_envs_together_are_k_envs_alone_step_for_step(game):
+    """Autoreset included: each env's episodes follow from its own seeds whatever its neighbours do."""
+    rng = np.random.default_rng(1)
+    actions = rng.integers(0, 6, size=(400, 3))
+    seeds = np.array([5, 6, 7])
+    together = play(MinAtarVectorEnv(game, 3), seeds, actions)
+    for k in range(3):
+        alone = play(MinAtarVectorEnv(game, 1), seeds[k:k + 1], actions[:, k:k + 1])
+        for part_together, part_alone in zip(together, alone):
+            assert np.array_equal(part_together[:, k], part_alone[:, 0])
+    assert together[2].sum() >= 3  # episodes ended, and the autoresets were compared too
