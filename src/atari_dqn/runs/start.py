@@ -77,7 +77,8 @@ def start_line(config: Config, device: torch.device, run_dir: Path) -> str:
         f"{config.num_envs * config.action_repeat_frames} frames each)")
     return (f"training {display_name(config.game)} ({config.preset} agent, {config.protocol} protocol) for "
             f"{frames:,} frames{rounded} ({frames // config.action_repeat_frames:,} agent steps) "
-            f"on {device}, {config.num_envs} envs, replay memory {config.replay_capacity_steps:,} transitions "
+            f"on {device}, {config.num_envs} env{'s' if config.num_envs != 1 else ''}, replay memory "
+            f"{config.replay_capacity_steps:,} transitions "
             f"({gigabytes:.2f} GB); run directory {run_dir}")
 
 
