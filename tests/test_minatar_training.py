@@ -343,3 +343,34 @@ def test_a_minatar_sweep_plans_the_five_games_with_minatar_dqn_by_default(tmp_pa
     assert all("/" not in spec.run_dir and spec.inside(tmp_path).run_dir.startswith(str(tmp_path)) for spec in specs)
     with pytest.raises(UserError, match="is not a MinAtar game"):
         sweep.plan(tmp_path, ["pong"], ["minatar-dqn"], [0])
+
+
+def test_a_minatar_run_killed_with_sigkill_resumes_from_its_last_checkpoint(tmp_path, cli_env):
+    import signal
+    import time
+
+    from atari_dqn.runs.checkpoint import load_run_checkpoint
+
+    run = tmp_path / "run"
+    base = [sys.executable, "-m", "atari_dqn.cli", "train"]
+    settings = ["--set", "replay_start_steps=300", "--set", "batch_size=8", "--set", "checkpoint_period_frames=500",
+                "--set", "log_period_steps=250", "--no-progress"]
+    env = {**cli_env, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen([*base, "--agent", "minatar-dqn", "--frames", "4000", "--run-dir", str(run), *settings],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    deadline = time.monotonic() + 240
+    while not (run / "checkpoints").exists() or len(list((run / "checkpoints").iterdir())) < 2:
+        assert proc.poll() is None, proc.communicate()[1]
+        assert time.monotonic() < deadline, "no second checkpoint"
+        time.sleep(0.05)
+    time.sleep(0.3)  # anywhere: mid-step, mid-update, mid-save
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    state, replay_file, directory = load_run_checkpoint(run)  # a complete checkpoint, its replay memory with it
+    assert state["counters"]["steps"] == int(directory.name) >= 1_000 and replay_file is not None
+    resumed = subprocess.run([*base, "--resume", str(run), "--no-progress"], capture_output=True, text=True,
+                             env=env, timeout=300)
+    assert resumed.returncode == 0 and "Traceback" not in resumed.stderr, resumed.stderr
+    assert f"resuming {run} from {int(directory.name):,} frames" in resumed.stdout
+    frames = [int(r["frames"]) for r in rows(run / "train.csv")]
+    assert frames == sorted(set(frames)) and frames[-1] == 4_000
