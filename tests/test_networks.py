@@ -283,20 +283,18 @@ def test_noisy_layer_noise_shapes_factorization_and_mean_weights():
     # f(x) = sgn(x) sqrt|x| of standard normals, drawn in that order from the generator.
     raw = torch.randn(5, generator=torch.Generator().manual_seed(1))
     torch.testing.assert_close(layer.noise_in, raw.sign() * raw.abs().sqrt())
+    x = torch.randn(4, 5)
     eps_w = torch.outer(layer.noise_out, layer.noise_in)
-    for rows in (4, NoisyLinear.BUILD_WEIGHT_ROWS):  # acting's factorized product, and a minibatch's built weight
-        x = torch.randn(rows, 5)
-        expected = x @ (layer.weight_mu + layer.weight_sigma * eps_w).T + layer.bias_mu + layer.bias_sigma * layer.noise_out
-        torch.testing.assert_close(layer(x), expected)
-        # ... and the same gradients as that explicit weight
-        explicit = [p.detach().clone().requires_grad_() for p in (layer.weight_mu, layer.weight_sigma,
-                                                                  layer.bias_mu, layer.bias_sigma)]
-        weight = explicit[0] + explicit[1] * eps_w
-        (x @ weight.T + explicit[2] + explicit[3] * layer.noise_out).square().sum().backward()
-        layer.zero_grad()
-        layer(x).square().sum().backward()
-        for got, want in zip((layer.weight_mu, layer.weight_sigma, layer.bias_mu, layer.bias_sigma), explicit):
-            torch.testing.assert_close(got.grad, want.grad)
+    expected = x @ (layer.weight_mu + layer.weight_sigma * eps_w).T + layer.bias_mu + layer.bias_sigma * layer.noise_out
+    torch.testing.assert_close(layer(x), expected)
+    # ... and the same gradients as that explicit weight (the layer never builds it)
+    explicit = [p.detach().clone().requires_grad_() for p in (layer.weight_mu, layer.weight_sigma,
+                                                              layer.bias_mu, layer.bias_sigma)]
+    weight = explicit[0] + explicit[1] * eps_w
+    (x @ weight.T + explicit[2] + explicit[3] * layer.noise_out).square().sum().backward()
+    layer(x).square().sum().backward()
+    for got, want in zip((layer.weight_mu, layer.weight_sigma, layer.bias_mu, layer.bias_sigma), explicit):
+        torch.testing.assert_close(got.grad, want.grad)
     noisy_out = layer(x)
     layer.reset_noise(g)
     assert not torch.allclose(layer(x), noisy_out)  # fresh noise, a different output

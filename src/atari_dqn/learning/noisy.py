@@ -43,18 +43,10 @@ class NoisyLinear(nn.Module):
         self.noise_out.copy_(self._scaled(torch.randn(self.out_features, generator=generator,
                                                       device=self.noise_out.device)))
 
-    # From this many rows on, building the noisy weight (three passes over it) costs less than the
-    # second matrix product of the factorized form, forward and backward: measured on this
-    # project's 2-core EPYC, 12-35% faster at 32 rows (1600 x 306, 3136 x 512), 2-10x slower at 1-4.
-    BUILD_WEIGHT_ROWS = 16
-
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not self.noise:
             return F.linear(x, self.weight_mu, self.bias_mu)
-        bias = self.bias_mu + self.bias_sigma * self.noise_out
-        if len(x) >= self.BUILD_WEIGHT_ROWS:  # a minibatch: the noisy weight itself, one product
-            return F.linear(x, torch.addcmul(self.weight_mu, self.weight_sigma,
-                                             torch.outer(self.noise_out, self.noise_in)), bias)
-        # acting (a few rows): x (mu_w + sigma_w * e_out e_in^T)^T = x mu_w^T + ((x * e_in) sigma_w^T) * e_out,
-        # the same product without building the p x q noisy weight
-        return F.linear(x, self.weight_mu, bias) + F.linear(x * self.noise_in, self.weight_sigma) * self.noise_out
+        # x (mu_w + sigma_w * e_out e_in^T)^T = x mu_w^T + ((x * e_in) sigma_w^T) * e_out: the same
+        # product without building the p x q noisy weight (three passes over it) at every forward.
+        noisy = F.linear(x * self.noise_in, self.weight_sigma) * self.noise_out
+        return F.linear(x, self.weight_mu, self.bias_mu + self.bias_sigma * self.noise_out) + noisy
