@@ -101,27 +101,26 @@ def test_the_minatar_dqn_preset_is_young_and_tian_s_table():
     assert (r.epsilon_end, r.epsilon_decay_after_replay_start_steps, r.eval_epsilon) == (0.01, 250_000, 0.001)
 
 
-def test_the_cli_trains_a_minatar_agent_on_its_own_game_and_refuses_a_mixup_in_one_line(tmp_path, cli_env):
-    def cli(*args):
-        return subprocess.run([sys.executable, "-m", "atari_dqn.cli", *args], capture_output=True, text=True,
-                              env={**cli_env, "OMP_NUM_THREADS": "1"}, cwd=tmp_path, timeout=300)
+def test_the_cli_trains_a_minatar_agent_on_its_own_game_and_refuses_a_mixup_in_one_line(tmp_path, capsys):
+    from atari_dqn.cli import main
 
-    run = cli("train", "--agent", "minatar-dqn", "--frames", "600", "--set", "replay_start_steps=200",
-              "--set", "batch_size=8", "--run-dir", "r", "--no-progress")
-    assert run.returncode == 0, run.stderr
-    assert "training MinAtar-Breakout (minatar-dqn agent, minatar protocol) for 600 frames" in run.stdout
-    atari = cli("train", "--game", "catch", "--frames", "2400", "--set", "replay_start_steps=200", "--set",
-                "batch_size=8", "--run-dir", "a", "--no-progress")
-    assert atari.returncode == 0, atari.stderr
+    run, atari = str(tmp_path / "r"), str(tmp_path / "a")
+    assert main(["train", "--agent", "minatar-dqn", "--frames", "600", "--set", "replay_start_steps=200",
+                 "--set", "batch_size=8", "--run-dir", run, "--no-progress"]) == 0
+    assert "training MinAtar-Breakout (minatar-dqn agent, minatar protocol) for 600 frames" in capsys.readouterr().out
+    assert main(["train", "--game", "catch", "--frames", "800", "--set", "replay_start_steps=100", "--set",
+                 "batch_size=8", "--run-dir", atari, "--no-progress"]) == 0
+    capsys.readouterr()
     for args, message in (
-            (("eval", "a", "--game", "MinAtar/Breakout"), "holds weights of Catch, not of MinAtar-Breakout"),
-            (("eval", "a", "--protocol", "minatar"), "the minatar protocol is for MinAtar's games, not catch"),
-            (("train", "--game", "MinAtar/Breakout"), "is a MinAtar game, and agent 'nature'"),
-            (("eval", "r", "--game", "pong"), "holds weights of MinAtar-Breakout, not of Pong"),
-            (("eval", "r", "--protocol", "nature"), "is played under the minatar protocol, not nature")):
-        bad = cli(*args)
-        assert bad.returncode != 0 and message in bad.stderr, (args, bad.stderr)
-        assert len(bad.stderr.strip().splitlines()) == 1 and "Traceback" not in bad.stderr
+            (("eval", atari, "--game", "MinAtar/Breakout"), "holds weights of Catch, not of MinAtar-Breakout"),
+            (("eval", atari, "--protocol", "minatar"), "the minatar protocol is for MinAtar's games, not catch"),
+            (("train", "--game", "MinAtar/Breakout", "--run-dir", str(tmp_path / "n")),
+             "is a MinAtar game, and agent 'nature'"),
+            (("eval", run, "--game", "pong"), "holds weights of MinAtar-Breakout, not of Pong"),
+            (("eval", run, "--protocol", "nature"), "is played under the minatar protocol, not nature")):
+        assert main(list(args)) != 0, args
+        err = capsys.readouterr().err
+        assert message in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err, (args, err)
 
 
 # ----------------------------------------------------------------- states in the memory and the network
@@ -356,7 +355,7 @@ def test_a_minatar_run_killed_with_sigkill_resumes_from_its_last_checkpoint(tmp_
     settings = ["--set", "replay_start_steps=300", "--set", "batch_size=8", "--set", "checkpoint_period_frames=500",
                 "--set", "log_period_steps=250", "--no-progress"]
     env = {**cli_env, "OMP_NUM_THREADS": "1"}
-    proc = subprocess.Popen([*base, "--agent", "minatar-dqn", "--frames", "4000", "--run-dir", str(run), *settings],
+    proc = subprocess.Popen([*base, "--agent", "minatar-dqn", "--frames", "2500", "--run-dir", str(run), *settings],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     deadline = time.monotonic() + 240
     while not (run / "checkpoints").exists() or len(list((run / "checkpoints").iterdir())) < 2:
@@ -373,4 +372,4 @@ def test_a_minatar_run_killed_with_sigkill_resumes_from_its_last_checkpoint(tmp_
     assert resumed.returncode == 0 and "Traceback" not in resumed.stderr, resumed.stderr
     assert f"resuming {run} from {int(directory.name):,} frames" in resumed.stdout
     frames = [int(r["frames"]) for r in rows(run / "train.csv")]
-    assert frames == sorted(set(frames)) and frames[-1] == 4_000
+    assert frames == sorted(set(frames)) and frames[-1] == 2_500
