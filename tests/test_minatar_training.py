@@ -18,7 +18,6 @@ from atari_dqn.envs.ale import make_env
 from atari_dqn.envs.games import display_name, normalize_game
 from atari_dqn.errors import UserError
 from atari_dqn.learning.agent import Agent
-from atari_dqn.learning.networks import build_network
 from atari_dqn.learning.optimizers import DeepMindRMSprop
 from atari_dqn.learning.patches import conv_hwc, unfold
 from atari_dqn.learning.replay import ReplayMemory, memory_bytes
