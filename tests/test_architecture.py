@@ -40,7 +40,8 @@ def test_the_package_keeps_every_import_contract():
 @pytest.mark.parametrize("file, planted, contract", [
     ("learning/agent.py", "from atari_dqn.runs import rundir", "learning knows nothing of games"),
     ("runs/train.py", "from atari_dqn.views import plots", "cli, commands and api on top"),
-    ("views/report.py", "from atari_dqn.runs import train", "views read runs, never the training loop"),
+    ("views/report.py", "from atari_dqn.runs import train", "views read runs, never the training loops"),
+    ("views/plots.py", "from atari_dqn.runs import rollouts", "views read runs, never the training loops"),
     ("runs/rundir.py", "from atari_dqn.runs import checkpoint", "no import cycle"),
 ])
 def test_an_import_against_the_direction_breaks_a_contract(tmp_path, file, planted, contract):

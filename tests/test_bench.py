@@ -80,3 +80,20 @@ def test_bench_of_a_minatar_agent_times_its_own_game_and_sets_the_update_against
     assert report["update_us"] == pytest.approx(1e6 / report["updates_per_s"])
     assert report["update_floor_us"] > 0
     assert report["update_over_floor"] == pytest.approx(report["update_us"] / report["update_floor_us"])
+
+
+def test_bench_of_pqn_sets_its_loop_against_its_rollout_bound_and_the_nature_loop(capsys):
+    assert main(["bench", "--agent", "pqn", "--game", "pong", "--seconds", "0.2", "--envs", "4", "--device", "cpu",
+                 "--json"]) == 0
+    out, err = capsys.readouterr()
+    report = json.loads(out)
+    assert err.splitlines()[0].startswith("bench: the pqn agent on pong, 4 envs x 32-step rollouts, cpu")
+    assert (report["rollout_steps"], report["updates_per_rollout"], report["minibatch_size"]) == (32, 64, 4)
+    rollout_s = (32 * 4 / report["env_steps_per_s"] + 32 * report["act_us"] / 1e6 + 64 * report["update_us"] / 1e6)
+    assert report["rollout_bound_steps_per_s"] == pytest.approx(4 * 32 / rollout_s, rel=1e-9)
+    shares = [report[f"{part}_share_of_rollout"] for part in ("env", "act", "update")]
+    assert sum(shares) == pytest.approx(1.0) and all(0 < s < 1 for s in shares)
+    assert report["loop_efficiency"] == pytest.approx(report["train_steps_per_s"] / report["rollout_bound_steps_per_s"])
+    assert report["train_frames_per_s"] == pytest.approx(4 * report["train_steps_per_s"])
+    assert report["train_frames_per_s_over_nature"] == pytest.approx(
+        report["train_frames_per_s"] / report["nature_train_frames_per_s"])

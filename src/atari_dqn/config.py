@@ -59,13 +59,25 @@ class Config:
     # What to play, and under which rules.
     game: str = _f("demon_attack", "the game: its ALE ROM id or minatar/<game>; any spelling is taken (DemonAttack, demon_attack, ALE/DemonAttack-v5, MinAtar/Breakout; 'atari-dqn games' lists them)")
     protocol: str = _f("nature", "training/evaluation protocol (see envs.PROTOCOLS; minatar for MinAtar's games)",
-                       choices=("nature", "sticky", "atari100k", "minatar"))
+                       choices=("nature", "sticky", "atari100k", "minatar", "pqn"))
     preset: str = _f("nature", "the agent (preset) these settings started from: --agent picks it",
                      choices=tuple(PRESETS))
     seed: int = _f(0, "seed of every random number generator of the run", min=0, max=2**31 - 1)
     num_envs: int = _f(4, "K, environments stepped together (one replay stream each)", min=1, max=256)
     total_frames: int = _f(200_000_000, "training length in emulator frames (Nature: 50M agent steps = 200M frames)",
                            min=1, max=MAX_FRAMES)
+
+    # The loop: DQN's (a replay memory and a target network) or PQN's (rollouts, Q(lambda) targets).
+    algorithm: str = _f("dqn", "the training loop: dqn (a replay memory and a target network: every agent but "
+                        "pqn) or pqn (Gallici et al. 2024: rollouts of num_envs x pqn_rollout_steps, Q(lambda) "
+                        "targets, a few epochs on each rollout, no replay memory, no target network)",
+                        choices=("dqn", "pqn"))
+    pqn_rollout_steps: int = _f(32, "PQN: agent steps each env takes in one rollout", min=1, max=4096)
+    pqn_epochs: int = _f(2, "PQN: passes over each rollout", min=1, max=100)
+    pqn_minibatches: int = _f(32, "PQN: minibatches each pass splits the rollout into (each num_envs x "
+                              "pqn_rollout_steps / pqn_minibatches transitions)", min=1, max=65_536)
+    q_lambda: float = _f(0.65, "PQN: lambda of the Q(lambda) targets (0: one-step Q-learning targets, 1: the "
+                         "return to the end of the rollout)", min=0.0, max=1.0)
 
     # The Atari preprocessing (done by ale-py's C++ vector env).
     action_repeat_frames: int = _f(4, "frames each action is repeated for (max over the last two)", min=1, max=16)
@@ -95,16 +107,19 @@ class Config:
     period_updates: int = _f(1, "gradient updates made each update period (Nature: 1; more for a replay ratio above "
                              "one update per agent step)", min=1, max=256)
     target_update_period_steps: int = _f(10_000, "target network copied every this many agent steps", min=1)
-    optimizer: str = _f("rmsprop", "rmsprop (DeepMind's centered form, or plain: rmsprop_centered) or adam",
-                        choices=("rmsprop", "adam"))
+    optimizer: str = _f("rmsprop", "rmsprop (DeepMind's centered form, or plain: rmsprop_centered), adam or radam "
+                        "(rectified Adam, PQN's)", choices=("rmsprop", "adam", "radam"))
     learning_rate: float = _f(0.00025, "learning rate of the optimizer", min=0.0, max=1.0)
+    learning_rate_schedule: str = _f("constant", "the learning rate over the run: constant, or linear from "
+                                     "learning_rate to 0 at the run's last update (PQN's MinAtar and CleanRL "
+                                     "settings; the pqn loop only)", choices=("constant", "linear"))
     rmsprop_gradient_momentum: float = _f(0.95, "RMSProp decay of the mean gradient (centered RMSProp)", min=0.0, max=1.0)
     rmsprop_squared_gradient_momentum: float = _f(0.95, "RMSProp decay of the mean squared gradient", min=0.0, max=1.0)
     rmsprop_min_squared_gradient: float = _f(0.01, "added to the variance estimate under the square root", min=0.0, max=1.0)
     rmsprop_centered: bool = _f(True, "subtract the squared mean gradient (DeepMind's RMSProp) or not (plain RMSProp)")
     rmsprop_epsilon_outside: bool = _f(False, "add rmsprop_min_squared_gradient after the square root, as "
                                        "torch.optim.RMSprop does (Young & Tian's MinAtar DQN), not under it (DeepMind's)")
-    adam_epsilon: float = _f(0.01 / 32, "Adam's epsilon (added to the root of the squared-gradient average)",
+    adam_epsilon: float = _f(0.01 / 32, "Adam's (and RAdam's) epsilon (added to the root of the squared-gradient average)",
                              min=0.0, max=1.0)
     torso: str = _f("nature", "the convolutions: Nature's three (3,136 features), the data-efficient two of "
                     "van Hasselt et al. 2019 (5x5 stride 5, 576 features), or MinAtar's one of 16 3x3 filters, "
@@ -112,6 +127,10 @@ class Config:
                     choices=("nature", "data-efficient", *MINATAR_TORSOS))
     hidden_units: int = _f(512, "units of the head's hidden layer (of each stream, dueling); 0: none, the output "
                            "layer reads the torso (Revisiting Rainbow's MinAtar networks)", min=0, max=65_536)
+    layer_norm: str = _f("none", "LayerNorm before each ReLU (PQN's network): none; channels, over the channels at "
+                         "each position after a convolution (purejaxql); chw, over channels x height x width "
+                         "(CleanRL); either one also over the units of the head's hidden layer",
+                         choices=("none", "channels", "chw"))
     max_grad_norm: float = _f(0.0, "clip the gradient to this global L2 norm before each step (0: no clipping)", min=0.0)
     td_loss: str = _f("huber", "the loss of one-Q heads (distribution none): Huber (Nature) or the squared error "
                       "(Dopamine's DQN, as Revisiting Rainbow runs it); a distributional head has its own loss",
@@ -170,6 +189,9 @@ class Config:
     epsilon_end: float = _f(0.1, "epsilon after the decay", min=0.0, max=1.0)
     epsilon_decay_after_replay_start_steps: int = _f(
         1_000_000, "agent steps, counted from the replay start, over which epsilon goes from start to end", min=1)
+    epsilon_decay_fraction: float = _f(0.0, "above 0: epsilon goes from start to end over this fraction of the "
+                                       "run's agent steps (PQN: 0.1), in place of "
+                                       "epsilon_decay_after_replay_start_steps", min=0.0, max=1.0)
 
     # Evaluation.
     eval_episodes: int = _f(30, "episodes of `atari-dqn eval` unless --episodes says otherwise", min=1, max=100_000)
@@ -216,10 +238,31 @@ class Config:
         if not self.c51_v_min < self.c51_v_max:
             raise UserError(f"c51_v_min ({self.c51_v_min}) must be below c51_v_max ({self.c51_v_max})")
         self._check_game_family()
+        if self.algorithm == "pqn":
+            self._check_pqn()
+        elif self.learning_rate_schedule != "constant":
+            raise UserError("learning_rate_schedule=linear is built for the pqn loop (algorithm=pqn); the dqn "
+                            "loop keeps a constant learning rate, as its papers do")
         need = min_slots_per_stream(self.history_frames, self.n_step)
         if self.replay_capacity_steps // self.num_envs < need:
             raise UserError(f"replay_capacity_steps ({self.replay_capacity_steps:,}) is too small for "
                             f"{self.num_envs} env streams: each needs at least {need} slots")
+
+    def _check_pqn(self) -> None:
+        """PQN has no replay memory and no target network: the switches that live there are refused."""
+        rollout = self.num_envs * self.pqn_rollout_steps
+        if rollout % self.pqn_minibatches:
+            raise UserError(f"pqn: a rollout of {self.num_envs} envs x {self.pqn_rollout_steps} steps = {rollout:,} "
+                            f"transitions does not split into {self.pqn_minibatches} equal minibatches")
+        refused = [(self.double, "double (it needs a target network)"),
+                   (self.replay != "uniform", "replay=prioritized (there is no replay memory)"),
+                   (self.n_step != 1, "n_step (Q(lambda) replaces n-step returns: set q_lambda)"),
+                   (self.distribution != "none", f"distribution={self.distribution} (PQN learns one Q per action)"),
+                   (self.munchausen, "munchausen (its target needs a target network)"),
+                   (self.noisy, "noisy layers (PQN explores by epsilon)")]
+        for on, what in refused:
+            if on:
+                raise UserError(f"algorithm=pqn does not take {what}")
 
     def _check_game_family(self) -> None:
         """A MinAtar game wants a MinAtar agent (10x10 states, no frame stack) and an Atari game an Atari one."""
@@ -261,12 +304,28 @@ class Config:
         return max(1, self.target_update_period_steps * self.period_updates // self.update_period_steps)
 
     @property
+    def pqn_minibatch_size(self) -> int:
+        """PQN: transitions per minibatch (num_envs x pqn_rollout_steps / pqn_minibatches; 128 for purejaxql)."""
+        return self.num_envs * self.pqn_rollout_steps // self.pqn_minibatches
+
+    @property
+    def run_steps(self) -> int:
+        """The agent steps a run of this config ends at (`run_frames` in agent steps)."""
+        return self.run_frames // self.action_repeat_frames
+
+    @property
     def run_frames(self) -> int:
         """The frames a run of this config ends at: `total_frames` rounded up to whole vector steps,
         since the `num_envs` envs step together (`action_repeat_frames` each): 2,500 frames on 4 envs
-        end at 2,512."""
-        per_vector_step = self.num_envs * self.action_repeat_frames
-        return -(-self.total_frames // per_vector_step) * per_vector_step
+        end at 2,512. The pqn loop stops only between rollouts: whole rollouts of `pqn_rollout_steps`
+        vector steps."""
+        return -(-self.total_frames // self.frames_per_round) * self.frames_per_round
+
+    @property
+    def frames_per_round(self) -> int:
+        """The frames of the loop's smallest whole unit: one vector step of the envs (dqn), one rollout (pqn)."""
+        steps = self.pqn_rollout_steps if self.algorithm == "pqn" else 1
+        return self.num_envs * self.action_repeat_frames * steps
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -139,6 +139,26 @@ MINATAR_PRESETS: dict[str, dict[str, Any]] = {
 PRESETS.update(MINATAR_PRESETS)
 MINATAR_AGENTS = tuple(MINATAR_PRESETS)
 
+# Gallici et al. 2024, PQN, in purejaxql's settings (config/alg/pqn_atari.yaml, pqn_minatar.yaml):
+# 128 envs x 32-step rollouts, 2 epochs x 32 minibatches, RAdam, gradient norm 10, Q(lambda 0.65),
+# LayerNorm over the channels after each conv and over the hidden layer, epsilon decayed over the
+# first 10% of the run. Atari: its envpool settings as the `pqn` protocol (no sticky actions, a lost
+# life a terminal, FIRE at reset, 30 no-ops, 108K-frame episodes), 200M frames, lr 2.5e-4 constant,
+# epsilon to 0.001, greedy evaluation. MinAtar: 10M frames, lr 5e-4 decayed to 0, epsilon to 0.05,
+# conv 16 3x3 (padded, as flax's default) -> LN -> 128 -> LN, on MinAtar's own published settings.
+_PQN = {"algorithm": "pqn", "num_envs": 128, "pqn_rollout_steps": 32, "pqn_epochs": 2, "pqn_minibatches": 32,
+        "q_lambda": 0.65, "optimizer": "radam", "adam_epsilon": 1e-8, "loss_reduction": "mean", "max_grad_norm": 10.0,
+        "layer_norm": "channels", "epsilon_start": 1.0, "epsilon_decay_fraction": 0.1, "periodic_eval_episodes": 8}
+PQN_PRESETS: dict[str, dict[str, Any]] = {
+    "pqn": {**_PQN, "protocol": "pqn", "fire_reset": True, "learning_rate": 0.00025, "epsilon_end": 0.001,
+            "eval_epsilon": 0.0, "eval_period_frames": 2_000_000},
+    "pqn-minatar": {**_MINATAR, **_PQN, "total_frames": 10_000_000, "learning_rate": 0.0005,
+                    "learning_rate_schedule": "linear", "epsilon_end": 0.05, "eval_epsilon": 0.0,
+                    "torso": "minatar-same", "hidden_units": 128},
+}
+PRESETS.update(PQN_PRESETS)
+MINATAR_AGENTS = (*MINATAR_AGENTS, "pqn-minatar")
+
 # One line per agent for `atari-dqn agents`: its paper and what differs from `nature`.
 AGENT_SUMMARIES: dict[str, str] = {
     "nature": "Mnih et al. 2015, Nature DQN as published (the defaults)",
@@ -171,4 +191,8 @@ AGENT_SUMMARIES: dict[str, str] = {
                           "noisy, C51 on +-100), Adam lr 1e-4",
     "revisiting-qrdqn": "MinAtar: Obando-Ceron & Castro 2021's QR-DQN (200 quantiles, 3-step, prioritized), Adam lr 1e-4",
     "revisiting-iqn": "MinAtar: Obando-Ceron & Castro 2021's IQN (N = N' = K = 32, 3-step), Adam lr 1e-4",
+    "pqn": "Gallici et al. 2024, PQN as purejaxql runs it: no replay memory, no target network; 128 envs x "
+           "32-step rollouts, Q(lambda 0.65) targets, 2 epochs x 32 minibatches, RAdam lr 2.5e-4, LayerNorm",
+    "pqn-minatar": "MinAtar: Gallici et al. 2024's PQN in purejaxql's MinAtar settings (128 x 32, lr 5e-4 "
+                   "decayed to 0, epsilon to 0.05, conv 16 -> LN -> 128 -> LN, 10M frames)",
 }

@@ -62,6 +62,11 @@ PROTOCOLS: dict[str, EvalProtocol] = {
         "Young & Tian 2019, MinAtar's games as published: its own sticky actions 0.1 "
         "(minatar_sticky_action_prob), difficulty ramping, all 6 actions, a frame per agent step, no "
         "time limit in training; evaluation episodes capped at 100,000 frames"),
+    "pqn": EvalProtocol(
+        "pqn", 0.0, True, 108_000,
+        "Gallici et al. 2024, the envpool settings of purejaxql's PQN: deterministic emulator, FIRE at reset "
+        "(fire_reset), up to 30 no-ops, a lost life is a terminal for learning, episodes capped at 108,000 "
+        "frames (30 minutes)"),
 }
 
 

@@ -259,3 +259,40 @@ def minatar_table(results: dict[str, dict[str, list[float]]],
                          f"{'≈' + _num(dqn.value) if dqn else ''} | {agent} | {len(values)} | "
                          f"{'' if at is None else f'{at:,}'} | {spread} |")
     return "\n".join(lines) + "\n"
+
+
+# --------------------------------------------------------------------------- PQN (CleanRL's results)
+PQN_SOURCE = "src/atari_dqn/data/pqn_scores.csv (see data/SOURCES.md)"
+
+
+@dataclass(frozen=True)
+class PQNScore:
+    """One row of `data/pqn_scores.csv`: CleanRL's PQN training return at a point of its run."""
+
+    game: str  # ROM id
+    agent_steps: int
+    frames: int
+    score: float
+    std: float | None  # over its seeds, where the table gives it
+    seeds: int
+    approximate: bool  # read from a learning curve
+    source: str
+
+    @property
+    def label(self) -> str:
+        how = "about " if self.approximate else ""
+        return f"CleanRL PQN at {self.agent_steps / 1e6:g}M agent steps: {how}{self.score:g}"
+
+
+@cache
+def _pqn() -> tuple[PQNScore, ...]:
+    path = resources.files("atari_dqn").joinpath("data", "pqn_scores.csv")
+    with path.open(encoding="utf-8", newline="") as file:
+        return tuple(PQNScore(row["game"], int(row["agent_steps"]), int(row["frames"]), float(row["score"]),
+                              _optional(row["std"]), int(row["seeds"]), row["approximate"] == "true", row["source"])
+                     for row in csv.DictReader(file))
+
+
+def pqn_scores(rom_id: str) -> list[PQNScore]:
+    """CleanRL's published PQN returns for a ROM id, earliest first (empty where it has none)."""
+    return sorted((row for row in _pqn() if row.game == rom_id), key=lambda row: row.frames)

@@ -18,6 +18,10 @@ change:
   is that shared term; there the advantage layer loses its per-action biases (a shared one would
   cancel in A - mean A).
 
+With `layer_norm` (PQN, Gallici et al. 2024) a LayerNorm comes before every ReLU: after each
+convolution (over its channels at each position, or over channels x height x width) and after
+the head's hidden layer.
+
 The head gives M numbers per action, as the value head (`values.py`: none, c51, qr, iqn) asks:
 one Q, 51 atoms' logits, 200 quantiles. IQN puts a `TauEmbedding` between torso and head: the
 torso's features are multiplied by an embedding of each fraction tau, and the head runs once per
@@ -49,26 +53,45 @@ from atari_dqn.learning.values import ScalarValue, ValueHead, make_value
 HIDDEN_UNITS = 512
 
 
+class ConvNorm(nn.Module):
+    """LayerNorm of a convolution's output (B, C, H, W), before its ReLU (PQN): over the C channels at
+    each position (`channels`, purejaxql's flax LayerNorm on NHWC) or over all of C x H x W (`chw`,
+    CleanRL's); a learned scale and offset per normalized element, as nn.LayerNorm has."""
+
+    def __init__(self, mode: str, channels: int, height: int, width: int) -> None:
+        super().__init__()
+        self.mode = mode
+        self.norm = nn.LayerNorm((channels,) if mode == "channels" else (channels, height, width))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.mode == "channels":  # on channels-last memory the permuted tensor is already contiguous
+            return self.norm(x.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
+        return self.norm(x)
+
+
 class ConvTorso(nn.Module):
-    """Convolutions with a ReLU after each, flattened: uint8 observations (B, history, *frame) to
-    features (B, out_features). An Atari frame is (84, 84) in [0, 255], scaled to [0, 1]; a MinAtar
-    frame is (channels, 10, 10) of 0/1, read as it is. The history and channel axes are one."""
+    """Convolutions with a ReLU after each (and, with `layer_norm`, a LayerNorm before it), flattened:
+    uint8 observations (B, history, *frame) to features (B, out_features). An Atari frame is (84, 84)
+    in [0, 255], scaled to [0, 1]; a MinAtar frame is (channels, 10, 10) of 0/1, read as it is. The
+    history and channel axes are one."""
 
     def __init__(self, layers: list[tuple[int, int, int]], history_frames: int = 4,
-                 frame_shape: tuple[int, ...] = (84, 84), *, padding: int = 0, scale: float = 1 / 255) -> None:
+                 frame_shape: tuple[int, ...] = (84, 84), *, padding: int = 0, scale: float = 1 / 255,
+                 layer_norm: str = "none") -> None:
         super().__init__()
         modules: list[nn.Module] = []
         channels = history_frames * (frame_shape[0] if len(frame_shape) == 3 else 1)
         self.input_shape = (channels, *frame_shape[-2:])
         self.scale = scale
+        shape = self.input_shape
         for out_channels, kernel, stride in layers:
-            modules += [nn.Conv2d(channels, out_channels, kernel_size=kernel, stride=stride, padding=padding),
-                        nn.ReLU()]
+            conv = nn.Conv2d(channels, out_channels, kernel_size=kernel, stride=stride, padding=padding)
+            shape = (out_channels, *((size + 2 * padding - kernel) // stride + 1 for size in shape[1:]))
+            modules += [conv, *([ConvNorm(layer_norm, *shape)] if layer_norm != "none" else []), nn.ReLU()]
             channels = out_channels
         self.convs = nn.Sequential(*modules, nn.Flatten())
         self.memory_format = torch.contiguous_format  # channels_last: set by QNetwork with the weights'
-        with torch.no_grad():
-            self.out_features = self.convs(torch.zeros(1, *self.input_shape)).shape[1]
+        self.out_features = math.prod(shape)
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
         if frames.dim() != 4:  # (B, history, channels, H, W): history and channels as one axis
@@ -81,16 +104,16 @@ class ConvTorso(nn.Module):
 class NatureTorso(ConvTorso):
     """conv 32x8x8 s4, conv 64x4x4 s2, conv 64x3x3 s1 (Mnih et al. 2015): 3,136 features from 84x84."""
 
-    def __init__(self, history_frames: int = 4, frame_shape: tuple[int, ...] = (84, 84)) -> None:
-        super().__init__([(32, 8, 4), (64, 4, 2), (64, 3, 1)], history_frames, frame_shape)
+    def __init__(self, history_frames: int = 4, frame_shape: tuple[int, ...] = (84, 84), layer_norm: str = "none") -> None:
+        super().__init__([(32, 8, 4), (64, 4, 2), (64, 3, 1)], history_frames, frame_shape, layer_norm=layer_norm)
 
 
 class DataEfficientTorso(ConvTorso):
     """conv 32x5x5 s5, conv 64x5x5 s5: 576 features from 84x84 (van Hasselt et al. 2019, the network
     that Kaixhin/Rainbow's `data-efficient` architecture builds for DER)."""
 
-    def __init__(self, history_frames: int = 4, frame_shape: tuple[int, ...] = (84, 84)) -> None:
-        super().__init__([(32, 5, 5), (64, 5, 5)], history_frames, frame_shape)
+    def __init__(self, history_frames: int = 4, frame_shape: tuple[int, ...] = (84, 84), layer_norm: str = "none") -> None:
+        super().__init__([(32, 5, 5), (64, 5, 5)], history_frames, frame_shape, layer_norm=layer_norm)
 
 
 class MinAtarTorso(ConvTorso):
@@ -100,13 +123,26 @@ class MinAtarTorso(ConvTorso):
 
     padding = 0
 
-    def __init__(self, history_frames: int = 1, frame_shape: tuple[int, ...] = (4, 10, 10)) -> None:
-        super().__init__([(16, 3, 1)], history_frames, frame_shape, padding=self.padding, scale=1.0)
+    def __init__(self, history_frames: int = 1, frame_shape: tuple[int, ...] = (4, 10, 10),
+                 layer_norm: str = "none") -> None:
+        super().__init__([(16, 3, 1)], history_frames, frame_shape, padding=self.padding, scale=1.0,
+                         layer_norm=layer_norm)
+        self.normed = layer_norm != "none"  # then convs[1] is the ConvNorm
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
         conv = self.convs[0]
         x = frames.reshape(len(frames), *self.input_shape)
-        return F.relu(conv_hwc(x, conv.weight, conv.bias, self.padding, self.scale))
+        features = conv_hwc(x, conv.weight, conv.bias, self.padding, self.scale)  # (B, H * W * C), position-major
+        if self.normed:
+            norm = self.convs[1].norm
+            if self.convs[1].mode == "channels":
+                features = F.layer_norm(features.view(len(x), -1, conv.out_channels), norm.normalized_shape,
+                                        norm.weight, norm.bias).view(len(x), -1)
+            else:  # the (C, H, W) scale and offset, in the features' (H, W, C) order
+                order = (1, 2, 0)
+                features = F.layer_norm(features, (features.shape[1],), norm.weight.permute(order).reshape(-1),
+                                        norm.bias.permute(order).reshape(-1))
+        return F.relu(features)
 
 
 class MinAtarSameTorso(MinAtarTorso):
@@ -125,9 +161,13 @@ def _linear(in_features: int, out_features: int, noisy_sigma0: float | None) -> 
         NoisyLinear(in_features, out_features, noisy_sigma0)
 
 
-def _hidden_layer(in_features: int, units: int, noisy_sigma0: float | None) -> nn.Module:
-    """fc `units` + ReLU, or nothing at all (0 units: the next layer reads the features themselves)."""
-    return nn.Sequential(_linear(in_features, units, noisy_sigma0), nn.ReLU()) if units else nn.Identity()
+def _hidden_layer(in_features: int, units: int, noisy_sigma0: float | None, layer_norm: bool = False) -> nn.Module:
+    """fc `units` (+ LayerNorm over them) + ReLU, or nothing at all (0 units: the next layer reads the
+    features themselves)."""
+    if not units:
+        return nn.Identity()
+    return nn.Sequential(_linear(in_features, units, noisy_sigma0), *([nn.LayerNorm(units)] if layer_norm else []),
+                         nn.ReLU())
 
 
 class PlainHead(nn.Module):
@@ -139,9 +179,10 @@ class PlainHead(nn.Module):
     """
 
     def __init__(self, in_features: int, num_actions: int, noisy_sigma0: float | None = None,
-                 outputs_per_action: int = 1, hidden_units: int = HIDDEN_UNITS, *, shared_bias: bool = False) -> None:
+                 outputs_per_action: int = 1, hidden_units: int = HIDDEN_UNITS, *, shared_bias: bool = False,
+                 layer_norm: bool = False) -> None:
         super().__init__()
-        self.hidden_layer = _hidden_layer(in_features, hidden_units, noisy_sigma0)
+        self.hidden_layer = _hidden_layer(in_features, hidden_units, noisy_sigma0, layer_norm)
         hidden_units = hidden_units or in_features
         self.outputs_per_action = outputs_per_action
         self.out_bias: nn.Parameter | None = None
@@ -177,10 +218,11 @@ class DuelingHead(nn.Module):
     """
 
     def __init__(self, in_features: int, num_actions: int, noisy_sigma0: float | None = None,
-                 outputs_per_action: int = 1, hidden_units: int = HIDDEN_UNITS, *, shared_bias: bool = False) -> None:
+                 outputs_per_action: int = 1, hidden_units: int = HIDDEN_UNITS, *, shared_bias: bool = False,
+                 layer_norm: bool = False) -> None:
         super().__init__()
-        self.value_hidden = _hidden_layer(in_features, hidden_units, noisy_sigma0)
-        self.advantage_hidden = _hidden_layer(in_features, hidden_units, noisy_sigma0)
+        self.value_hidden = _hidden_layer(in_features, hidden_units, noisy_sigma0, layer_norm)
+        self.advantage_hidden = _hidden_layer(in_features, hidden_units, noisy_sigma0, layer_norm)
         hidden_units = hidden_units or in_features
         self.num_actions, self.outputs_per_action, self.units = num_actions, outputs_per_action, hidden_units
         self.value_out = _linear(hidden_units, outputs_per_action, noisy_sigma0)
@@ -233,13 +275,13 @@ class QNetwork(nn.Module):
                  frame_shape: tuple[int, int] = (84, 84), *, bf16: bool = False, dueling: bool = False,
                  noisy_sigma0: float | None = None, value: ValueHead | None = None, torso: str = "nature",
                  hidden_units: int = HIDDEN_UNITS, channels_last: bool | None = None,
-                 shared_action_bias: bool = False) -> None:
+                 shared_action_bias: bool = False, layer_norm: str = "none") -> None:
         super().__init__()
         self.num_actions = num_actions
         self.bf16 = bf16
         self.channels_last = bf16 if channels_last is None else channels_last
         self.value = ScalarValue() if value is None else value
-        self.torso = TORSOS[torso](history_frames, frame_shape)
+        self.torso = TORSOS[torso](history_frames, frame_shape, layer_norm=layer_norm)
         self.tau_embedding: TauEmbedding | None = None
         if self.value.embedding_dim:  # IQN
             self.tau_embedding = TauEmbedding(self.value.embedding_dim, self.torso.out_features)
@@ -248,7 +290,8 @@ class QNetwork(nn.Module):
                                  persistent=False)
         self.head = HEADS["dueling" if dueling else "plain"](self.torso.out_features, num_actions, noisy_sigma0,
                                                              self.value.outputs, hidden_units,
-                                                             shared_bias=shared_action_bias)
+                                                             shared_bias=shared_action_bias,
+                                                             layer_norm=layer_norm != "none")
         self.noisy_layers = [m for m in self.modules() if isinstance(m, NoisyLinear)]
         self.eval_noise = True  # noisy layers keep their noise in eval mode (build_network: config.noisy_eval)
         if self.channels_last:
@@ -342,7 +385,7 @@ def build_network(config: Any, num_actions: int, device: torch.device | str = "c
                        dueling=config.dueling, noisy_sigma0=config.noisy_sigma0 if config.noisy else None,
                        value=make_value(config), torso=config.torso, hidden_units=config.hidden_units,
                        channels_last=(bf16 or device.type == "cpu") and config.torso in CHANNELS_LAST_TORSOS,
-                       shared_action_bias=config.shared_action_bias)
+                       shared_action_bias=config.shared_action_bias, layer_norm=config.layer_norm)
     network.eval_noise = config.noisy_eval == "noise"
     return network.to(device)
 

@@ -154,7 +154,8 @@ class DeepMindRMSprop(torch.optim.Optimizer):
 # What each optimizer keeps per parameter once it has updated it: tensors shaped like the
 # parameter, except Adam's step count (a scalar tensor).
 _STATE_KEYS = {DeepMindRMSprop: DeepMindRMSprop.STATE_KEYS,
-               torch.optim.Adam: frozenset({"step", "exp_avg", "exp_avg_sq"})}
+               torch.optim.Adam: frozenset({"step", "exp_avg", "exp_avg_sq"}),
+               torch.optim.RAdam: frozenset({"step", "exp_avg", "exp_avg_sq"})}
 _SCALAR_STATE = frozenset({"step"})
 # Settings of an optimizer's param group that choose how torch computes the step, not what it
 # computes: a checkpoint's values for them give way to the running version's.
@@ -166,8 +167,11 @@ ADDED_GROUP_KEYS = {"epsilon_outside": False}
 
 def make_optimizer(params: Iterable[torch.nn.Parameter], config) -> torch.optim.Optimizer:
     """The optimizer a run's config names: DeepMind's centered RMSProp (or plain RMSProp with
-    `rmsprop_centered=False`), or Adam with its epsilon (the distributional agents' and M-DQN's)."""
+    `rmsprop_centered=False`), Adam with its epsilon (the distributional agents' and M-DQN's), or
+    RAdam (Liu et al. 2020, PQN's: Adam with its early steps' variance rectified)."""
     params = list(params)
+    if config.optimizer == "radam":  # torch has no fused RAdam; foreach is its fastest form
+        return torch.optim.RAdam(params, lr=config.learning_rate, eps=config.adam_epsilon, foreach=True)
     if config.optimizer == "adam":
         # fused: one pass over each parameter's tensors in place of a dozen (8x faster on CPU);
         # capturable on a GPU: its step count stays on the device, so a CUDA graph can replay the step

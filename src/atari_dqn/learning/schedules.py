@@ -43,12 +43,16 @@ def training_epsilon(config: Config, steps: int) -> float:
     """Epsilon of the behaviour policy after `steps` agent steps of training (summed over the envs).
 
     1.0 until the replay start (the uniform random policy that fills the memory), then the
-    configured decay over `epsilon_decay_after_replay_start_steps` agent steps.
+    configured decay over `epsilon_decay_after_replay_start_steps` agent steps, or over
+    `epsilon_decay_fraction` of the run's agent steps where that is set. The pqn loop has no replay
+    start: its decay counts from step 0.
     """
-    if steps < config.replay_start_steps:
+    start = 0 if config.algorithm == "pqn" else config.replay_start_steps
+    if steps < start:
         return 1.0
-    return epsilon_at(steps - config.replay_start_steps, config.epsilon_schedule, config.epsilon_start,
-                      config.epsilon_end, config.epsilon_decay_after_replay_start_steps)
+    decay = (max(1, round(config.epsilon_decay_fraction * config.run_steps)) if config.epsilon_decay_fraction
+             else config.epsilon_decay_after_replay_start_steps)
+    return epsilon_at(steps - start, config.epsilon_schedule, config.epsilon_start, config.epsilon_end, decay)
 
 
 def priority_beta(config: Config, steps: int) -> float:

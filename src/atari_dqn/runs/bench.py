@@ -155,6 +155,8 @@ def run_bench(game: str, *, device: torch.device, num_envs: int | None = None, s
     if num_envs is not None:
         overrides["num_envs"] = num_envs
     config = make_config(preset, overrides)
+    if config.algorithm == "pqn":
+        return run_pqn_bench(config, device=device, seconds=seconds, log=say)
     k = config.num_envs
     rng = np.random.default_rng(0)
     report: dict[str, Any] = {
@@ -232,14 +234,96 @@ def run_bench(game: str, *, device: torch.device, num_envs: int | None = None, s
     return report
 
 
+def rollout_steps_per_s(config: Config, device: torch.device, seconds: float) -> float:
+    """Agent steps per second of the real PQN loop (rollouts and their updates), after one rollout,
+    for about `seconds`, in a temporary run directory."""
+    from atari_dqn.runs.rollouts import RolloutTrainer
+
+    per_rollout = config.num_envs * config.pqn_rollout_steps
+    loop_config = config.replace(total_frames=10**12, eval_period_frames=0, checkpoint_period_frames=10**12,
+                                 heldout_states=100)
+    with tempfile.TemporaryDirectory() as tmp:
+        trainer = RolloutTrainer(loop_config, tmp, device, progress=False, tensorboard=False)
+        try:
+            trainer.run(until_steps=per_rollout)
+            start_steps, start = trainer.counters.steps, time.perf_counter()
+            while time.perf_counter() - start < seconds:
+                trainer.run(until_steps=trainer.counters.steps + per_rollout)
+            return (trainer.counters.steps - start_steps) / (time.perf_counter() - start)
+        finally:
+            trainer.env.close()
+            trainer.metrics.close()
+
+
+def run_pqn_bench(config: Config, *, device: torch.device, seconds: float,
+                  log: Callable[[str], None]) -> dict[str, Any]:
+    """PQN's parts (the N envs, the acting forward pass for N states, one minibatch update) and its
+    loop, set against the bound the parts give for a rollout (`rollout_bound_steps_per_s`: T env
+    steps and T acting passes, then epochs x minibatches updates, one after another), with each
+    part's share of it; then the Nature DQN loop on the same game in the same process, for the
+    ratio `train_frames_per_s_over_nature`."""
+    from atari_dqn.learning.pqn import PQNLearner
+
+    k, steps = config.num_envs, config.pqn_rollout_steps
+    rng = np.random.default_rng(0)
+    updates = config.pqn_epochs * config.pqn_minibatches
+    report: dict[str, Any] = {
+        "agent": config.preset, "game": config.game, "num_envs": k, "device": str(device), "torch": torch.__version__,
+        "torch_threads": torch.get_num_threads(), "cpu_count": os.cpu_count(), "machine": platform.machine(),
+        "rollout_steps": steps, "updates_per_rollout": updates, "minibatch_size": config.pqn_minibatch_size,
+    }
+    log(f"bench: the {config.preset} agent on {config.game}, {k} envs x {steps}-step rollouts, {device}; "
+        f"about {seconds:g} s a measurement")
+    log(f"  measuring the env alone: {k} envs stepped with random actions")
+    env = make_env(config, k)
+    obs, _ = env.reset(seed=0)
+    num_actions = env.num_actions
+
+    def env_step() -> int:
+        env.step(rng.integers(0, num_actions, size=k))
+        return k
+
+    report["env_steps_per_s"] = _rate(env_step, seconds)
+    env.close()
+    learner = PQNLearner(num_actions, config, device)
+    report["precision"] = "bf16" if learner.online.bf16 else "fp32"
+    log(f"  measuring the acting pass: one forward pass for {k} states, epsilon-greedy, with max Q kept")
+    report["act_us"] = 1e6 / _rate(lambda: (learner.act(obs, 0.5), 1)[1], seconds / 2)
+    log(f"  measuring updates: one minibatch of {config.pqn_minibatch_size}")
+    batch = config.pqn_minibatch_size
+    states = torch.as_tensor(_random_frames(config, rng, (batch, config.history_frames)), device=device)
+    actions = torch.as_tensor(rng.integers(0, num_actions, batch), device=device)
+    targets = torch.as_tensor(rng.normal(size=batch).astype(np.float32), device=device)
+    sync = torch.cuda.synchronize if device.type == "cuda" else None
+    report["update_us"] = 1e6 / _rate(lambda: (learner.learn(states, actions, targets, config.learning_rate), 1)[1],
+                                      seconds, sync=sync)
+    rollout_s = {"env": steps * k / report["env_steps_per_s"], "act": steps * report["act_us"] / 1e6,
+                 "update": updates * report["update_us"] / 1e6}
+    bound = k * steps / sum(rollout_s.values())
+    report["rollout_bound_steps_per_s"] = bound
+    for part, cost in rollout_s.items():
+        report[f"{part}_share_of_rollout"] = cost / sum(rollout_s.values())
+    log(f"  measuring the whole loop: one rollout, then about {seconds:g} s of rollouts and updates")
+    report["train_steps_per_s"] = rollout_steps_per_s(config, device, seconds)
+    report["loop_efficiency"] = report["train_steps_per_s"] / bound
+    report["train_frames_per_s"] = report["train_steps_per_s"] * config.action_repeat_frames
+    if config.frame_shape == (84, 84):  # an Atari game: the Nature DQN loop beside it, in this sitting
+        log(f"  measuring the Nature DQN loop on {config.game} for comparison: 2,000 random agent steps, then "
+            f"about {seconds:g} s of training")
+        nature = make_config("nature", {"game": config.game})
+        report["nature_train_frames_per_s"] = train_steps_per_s(nature, device, seconds) * nature.action_repeat_frames
+        report["train_frames_per_s_over_nature"] = report["train_frames_per_s"] / report["nature_train_frames_per_s"]
+    return report
+
+
 def format_report(report: dict[str, Any]) -> str:
     """The report as aligned `name  value` lines."""
     lines = []
     for key, value in report.items():
         text = f"{value:,.1f}" if isinstance(value, float) else str(value)
-        if key.startswith("loop_efficiency") or key == "update_over_floor":
+        if key.startswith("loop_efficiency") or key in ("update_over_floor", "train_frames_per_s_over_nature"):
             text = f"{value:.2f}"
-        elif key == "sampler_share_of_update":
+        elif key == "sampler_share_of_update" or key.endswith("_share_of_rollout"):
             text = f"{value:.1%}"
         lines.append(f"{key:30s} {text}")
     return "\n".join(lines)

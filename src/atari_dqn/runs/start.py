@@ -12,8 +12,10 @@ from atari_dqn import checks
 from atari_dqn.config import Config
 from atari_dqn.errors import UserError
 from atari_dqn.runs import rundir
-from atari_dqn.runs.checkpoint import STATE_FILE, complete_checkpoints, is_model_file, load_checkpoint
+from atari_dqn.runs.checkpoint import STATE_FILE, complete_checkpoints, is_model_file, load_checkpoint, load_run_checkpoint
+from atari_dqn.runs.rollouts import RolloutTrainer
 from atari_dqn.runs.runlock import RunLock
+from atari_dqn.runs.state import state_config
 from atari_dqn.runs.stopping import TrainResult
 from atari_dqn.runs.train import Trainer
 
@@ -61,7 +63,12 @@ def train(config: Config, run_dir: str | Path | None = None, *, device: str | to
         log(start_line(config, device, run_dir))
         for warning in config.warnings():
             log(f"warning: {warning}")
-        return Trainer(config, run_dir, device, progress=progress, tensorboard=tensorboard).run()
+        return loop_class(config)(config, run_dir, device, progress=progress, tensorboard=tensorboard).run()
+
+
+def loop_class(config: Config) -> type[Trainer] | type[RolloutTrainer]:
+    """The training loop `config.algorithm` names: DQN's (`Trainer`) or PQN's (`RolloutTrainer`)."""
+    return RolloutTrainer if config.algorithm == "pqn" else Trainer
 
 
 def start_line(config: Config, device: torch.device, run_dir: Path) -> str:
@@ -69,17 +76,25 @@ def start_line(config: Config, device: torch.device, run_dir: Path) -> str:
     from atari_dqn.envs.games import display_name
     from atari_dqn.learning.replay import memory_bytes
 
-    gigabytes = memory_bytes(config.replay_capacity_steps, config.num_envs, config.frame_shape,
-                             replay=config.replay) / 1e9
     frames = config.run_frames
+    unit = "rollouts" if config.algorithm == "pqn" else "steps"
     rounded = "" if frames == config.total_frames else (
-        f" (--frames {config.total_frames:,} rounded up to whole steps of the {config.num_envs} envs together, "
-        f"{config.num_envs * config.action_repeat_frames} frames each)")
+        f" (--frames {config.total_frames:,} rounded up to whole {unit} of the {config.num_envs} envs together, "
+        f"{config.frames_per_round:,} frames each)")
+    if config.algorithm == "pqn":
+        from atari_dqn.learning.pqn import rollout_bytes
+
+        memory = (f"rollouts of {config.pqn_rollout_steps} steps, {config.pqn_epochs} epochs x "
+                  f"{config.pqn_minibatches} minibatches of {config.pqn_minibatch_size} "
+                  f"({rollout_bytes(config) / 1e9:.2f} GB a rollout)")
+    else:
+        gigabytes = memory_bytes(config.replay_capacity_steps, config.num_envs, config.frame_shape,
+                                 replay=config.replay) / 1e9
+        memory = f"replay memory {config.replay_capacity_steps:,} transitions ({gigabytes:.2f} GB)"
     return (f"training {display_name(config.game)} ({config.preset} agent, {config.protocol} protocol) for "
             f"{frames:,} frames{rounded} ({frames // config.action_repeat_frames:,} agent steps) "
-            f"on {device}, {config.num_envs} env{'s' if config.num_envs != 1 else ''}, replay memory "
-            f"{config.replay_capacity_steps:,} transitions "
-            f"({gigabytes:.2f} GB); run directory {run_dir}")
+            f"on {device}, {config.num_envs} env{'s' if config.num_envs != 1 else ''}, {memory}; "
+            f"run directory {run_dir}")
 
 
 def resume(run_dir: str | Path, *, total_frames: int | None = None, device: str | torch.device = "auto",
@@ -98,8 +113,10 @@ def resume(run_dir: str | Path, *, total_frames: int | None = None, device: str 
                         f"no atari-dqn checkpoint or model): there is nothing here to resume")
     device = checks.device(device)
     with RunLock(run_dir):
-        return Trainer.resume(run_dir, device, total_frames=total_frames, progress=progress,
-                              tensorboard=tensorboard).run()
+        loaded = load_run_checkpoint(run_dir)
+        config = state_config(loaded[0], loaded[2] / STATE_FILE)
+        return loop_class(config).resume(run_dir, device, total_frames=total_frames, progress=progress,
+                                         tensorboard=tensorboard, loaded=loaded).run()
 
 
 # Names a directory may hold and still be trained into as if empty: the run lock's pid file, and

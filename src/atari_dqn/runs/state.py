@@ -17,7 +17,7 @@ from atari_dqn.envs.ale import episode_seeds, restore_episodes
 from atari_dqn.errors import UserError
 
 if TYPE_CHECKING:
-    from atari_dqn.runs.train import Trainer
+    from atari_dqn.runs.loop import RunLoop
 
 
 @dataclass
@@ -142,7 +142,7 @@ def check_state(state: Any, config: Config, source: Path | None, num_actions: in
         count(offset, f"metrics.offsets.{name}")
 
 
-def capture(self: Trainer) -> dict[str, Any]:
+def capture(self: RunLoop) -> dict[str, Any]:
     """Everything the loop of `self` needs to continue exactly, except the replay frames (saved beside it)."""
     t = torch.from_numpy
     return {
@@ -150,8 +150,8 @@ def capture(self: Trainer) -> dict[str, Any]:
         "num_actions": self.env.num_actions,
         "counters": dict(self.counters.__dict__),
         "agent": self.agent.state_dict(),
-        "replay_rng": self.replay.rng.bit_generator.state,
-        "sampler": self.replay.sampler.state_dict(),
+        "replay_rng": None if self.replay is None else self.replay.rng.bit_generator.state,
+        "sampler": {} if self.replay is None else self.replay.sampler.state_dict(),
         "torch_rng": torch.get_rng_state(),
         "python_rng": random.getstate(),
         "heldout": None if self.heldout is None else t(self.heldout.copy()),
@@ -167,7 +167,7 @@ def capture(self: Trainer) -> dict[str, Any]:
     }
 
 
-def restore(self: Trainer, state: dict[str, Any], replay_file: Path | None, source: Path | None) -> None:
+def restore(self: RunLoop, state: dict[str, Any], replay_file: Path | None, source: Path | None) -> None:
     """Put `self` (a trainer just built) where `state` says its run stood; refuse a state that does not
     fit, before any file of the run is touched."""
     where = f"{source}: " if source is not None else ""
@@ -175,8 +175,9 @@ def restore(self: Trainer, state: dict[str, Any], replay_file: Path | None, sour
         check_state(state, self.config, source, self.env.num_actions)
         self.counters = Counters(**state["counters"])
         self.agent.load_state_dict(state["agent"])
-        self.replay.rng.bit_generator.state = state["replay_rng"]
-        self.replay.sampler.load_state_dict(state.get("sampler", {}))
+        if self.replay is not None:
+            self.replay.rng.bit_generator.state = state["replay_rng"]
+            self.replay.sampler.load_state_dict(state.get("sampler", {}))
         torch.set_rng_state(state["torch_rng"])
         random.setstate(as_tuples(state["python_rng"]))
         self.heldout = None if state["heldout"] is None else state["heldout"].numpy()
@@ -204,6 +205,8 @@ def restore(self: Trainer, state: dict[str, Any], replay_file: Path | None, sour
         raise UserError(f"{where}the environments could not be brought back to the checkpoint's state "
                         "(a different ale-py or ROM?); resume is not possible")
 
+    if self.replay is None:  # a loop without a replay memory (PQN): nothing more to bring back
+        return
     if replay_file is not None:
         try:
             self.replay.load(replay_file)

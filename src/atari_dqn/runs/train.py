@@ -9,7 +9,6 @@ updates are due so that there are `period_updates` updates (1 for Nature DQN) pe
 from __future__ import annotations
 
 import time
-from collections import deque
 from pathlib import Path
 from typing import Any
 
@@ -17,20 +16,19 @@ import numpy as np
 import torch
 
 from atari_dqn.config import Config, save_config
-from atari_dqn.envs.ale import PROTOCOLS, VectorEnv, episode_seeds, make_env
-from atari_dqn.errors import UserError
+from atari_dqn.envs.ale import PROTOCOLS, VectorEnv, make_env
 from atari_dqn.learning.agent import Agent
 from atari_dqn.learning.replay import check_memory, make_replay
-from atari_dqn.learning.schedules import priority_beta, training_epsilon
+from atari_dqn.learning.schedules import priority_beta
 from atari_dqn.runs import checkpoint, rundir
-from atari_dqn.runs.evaluate import periodic_evaluation
+from atari_dqn.runs.loop import RunLoop
 from atari_dqn.runs.metrics import MetricsWriter
 from atari_dqn.runs.progress import Progress, learning_seconds_per_frame
-from atari_dqn.runs.state import Counters, action_log_width, capture, restore, resume_config
+from atari_dqn.runs.state import Counters, restore, resume_config
 from atari_dqn.runs.stopping import StopFlag, TrainResult
 
 
-class Trainer:
+class Trainer(RunLoop):
     """One training run in `run_dir`; `Trainer.resume(run_dir)` continues one from its checkpoint."""
 
     def __init__(self, config: Config, run_dir: Path, device: torch.device, *,
@@ -62,11 +60,7 @@ class Trainer:
         self.replay = make_replay(config, self.num_envs)
         self.counters = Counters(learn_start_steps=config.replay_start_steps)
         self.heldout: np.ndarray | None = None
-        self.recent_scores: deque[float] = deque(maxlen=100)
-        self.recent_mean: float | None = None
-        self.loss_sum = torch.zeros((), device=device)  # since the last train.csv row
-        self.q_sum = torch.zeros((), device=device)
-        self.logged_updates = 0
+        self._init_accumulators()
         self.show_progress = progress
         self.replay_warning_given = False
         if resume_state is None:
@@ -80,9 +74,10 @@ class Trainer:
 
     @classmethod
     def resume(cls, run_dir: Path, device: torch.device, *, total_frames: int | None = None,
-               progress: bool = True, tensorboard: bool = True, env: VectorEnv | None = None) -> "Trainer":
-        """Continue the run in `run_dir` from its newest loadable checkpoint."""
-        state, replay_file, directory = checkpoint.load_run_checkpoint(run_dir)
+               progress: bool = True, tensorboard: bool = True, env: VectorEnv | None = None,
+               loaded: tuple[dict[str, Any], Path | None, Path] | None = None) -> Trainer:
+        """Continue the run in `run_dir` from its newest loadable checkpoint (`loaded`, if already read)."""
+        state, replay_file, directory = loaded or checkpoint.load_run_checkpoint(run_dir)
         source = directory / checkpoint.STATE_FILE
         config = resume_config(state, source, run_dir, total_frames)
         print(f"resuming {run_dir} from {state['counters']['steps'] * config.action_repeat_frames:,} frames "
@@ -91,26 +86,7 @@ class Trainer:
         return cls(config, run_dir, device, env=env, progress=progress, tensorboard=tensorboard,
                    resume_state=state, replay_file=replay_file, state_file=source)
 
-    @property
-    def frames(self) -> int:
-        return self.counters.steps * self.config.action_repeat_frames
-
-    def epsilon(self) -> float:
-        """The behaviour policy's epsilon now (1 during the replay start, then the decay in agent steps)."""
-        return training_epsilon(self.config, self.counters.steps)
-
     # ----------------------------------------------------------------- the loop
-    def _start_episodes(self) -> None:
-        k = self.num_envs
-        self.episode_index = np.zeros(k, dtype=np.int64)  # episodes each env has started, minus one
-        obs, info = self.env.reset(episode_seeds(self.config.seed, np.arange(k), self.episode_index))
-        self.replay.add_first(np.arange(k), obs)
-        self.obs, self.lives = obs, info["lives"]
-        self.score = np.zeros(k)
-        self.length = np.zeros(k, dtype=np.int64)  # agent steps into the current episode
-        # The actions of the current episodes: with their seeds they let a resume replay them exactly.
-        self.action_log = np.zeros((k, action_log_width(self.config)), dtype=np.uint8)
-
     def run(self, until_steps: int | None = None) -> TrainResult:
         """Train until `total_frames` (or `until_steps` agent steps, or a stop signal)."""
         try:
@@ -124,7 +100,7 @@ class Trainer:
         stop_steps = total_steps if until_steps is None else min(until_steps, total_steps)
         all_envs = np.arange(self.num_envs)
         overlap = self.overlap_env
-        obs, lives, score, length, action_log = self.obs, self.lives, self.score, self.length, self.action_log
+        obs, lives, score, length = self.obs, self.lives, self.score, self.length
         progress = None
         if self.show_progress:
             learn_start_frames = n.learn_start_steps * c.action_repeat_frames
@@ -143,9 +119,7 @@ class Trainer:
             while n.steps < stop_steps and not stop:
                 epsilon = self.epsilon()
                 actions = agent.act(obs, epsilon)
-                if length.max() >= action_log.shape[1]:
-                    action_log = self.action_log = np.pad(action_log, ((0, 0), (0, action_log.shape[1])))
-                action_log[all_envs, length] = actions
+                self._log_actions(actions)
                 if overlap:  # the envs step in ale-py's threads while the learner works
                     env.send(actions)
                     self._learn_due()
@@ -228,69 +202,13 @@ class Trainer:
             if n.updates % c.target_update_period_updates == 0:
                 agent.sync_target()
 
-    def _next_episodes(self, ended: np.ndarray, score: np.ndarray, length: np.ndarray
-                       ) -> tuple[np.ndarray, np.ndarray]:
-        """Log the finished episodes (a rare event) and start the next ones in those envs."""
-        n, envs = self.counters, np.flatnonzero(ended)
-        for k in envs:
-            self.metrics.episode({"frames": self.frames, "steps": n.steps, "updates": n.updates, "env": int(k),
-                                  "score": float(score[k]),
-                                  "length_frames": int(length[k]) * self.config.action_repeat_frames})
-            self.recent_scores.append(float(score[k]))
-            n.episodes += 1
-        score[envs] = 0.0
-        length[envs] = 0
-        self.recent_mean = float(np.mean(self.recent_scores))
-        self.episode_index[envs] += 1
-        obs, info = self.env.reset(episode_seeds(self.config.seed, envs, self.episode_index[envs]), mask=ended)
-        self.replay.add_first(envs, obs[envs])
-        return obs, info["lives"]
+    def _episodes_started(self, envs: np.ndarray, obs: np.ndarray) -> None:
+        self.replay.add_first(envs, obs)
 
-    def finish(self) -> None:
-        """Save the checkpoint and the model file, close files and the env."""
-        self.save_checkpoint()
-        self.save_model()
-        self.metrics.close()
-        self.env.close()
-
-    # ----------------------------------------------------------------- helpers
-    def _next_multiple(self, period: int) -> int:
-        return 0 if period == 0 else (self.frames // period + 1) * period
-
-    def periodic_eval(self) -> None:
-        n = self.counters
-        row = periodic_evaluation(self.agent.online, self.config, n.steps, self.device)
-        self.metrics.evaluation({"frames": self.frames, "steps": n.steps, "updates": n.updates, **row})
-        self.metrics.flush()
-
-    def _check_finite(self) -> None:
-        """Stop on a NaN or infinite loss before it reaches a checkpoint (one sync per call)."""
-        if not bool(torch.isfinite(self.loss_sum)):
-            last = checkpoint.complete_checkpoints(self.run_dir)
-            where = f"the last good checkpoint is {last[-1]}" if last else "no checkpoint was saved"
-            raise UserError(f"the loss became NaN or infinite between updates {self.logged_updates:,} and "
-                            f"{self.counters.updates:,}; training stopped, {where}")
-
-    def save_checkpoint(self) -> Path:
-        """Write a checkpoint directory (state + replay memory when the disk has room)."""
-        self._check_finite()
+    def _replay_writer(self):
         c = self.config
         fits, warning = checkpoint.replay_fits(self.run_dir, self.replay) if c.checkpoint_replay else (False, "")
         if c.checkpoint_replay and not fits and not self.replay_warning_given:  # said once per run
             print(warning, flush=True)
             self.replay_warning_given = True
-        write_replay = self.replay.save if fits else None
-        try:
-            return checkpoint.save_run_checkpoint(self.run_dir, self.frames, capture(self), write_replay,
-                                                  keep=c.keep_checkpoints)
-        except OSError as e:  # the partial checkpoint is already removed
-            raise checkpoint.write_failed(self.run_dir, f"the checkpoint at {self.frames:,} frames", e) from None
-
-    def save_model(self) -> None:
-        try:
-            checkpoint.save_model(self.run_dir / rundir.MODEL_FILE, self.agent.online, self.config, self.env.num_actions,
-                                  frames=self.frames, updates=self.counters.updates)
-            rundir.write_summary(self.run_dir, {"frames": self.frames, **self.counters.__dict__,
-                                                "protocol": self.protocol.to_dict()})
-        except OSError as e:
-            raise checkpoint.write_failed(self.run_dir, e.filename or str(self.run_dir / rundir.MODEL_FILE), e) from None
+        return self.replay.save if fits else None

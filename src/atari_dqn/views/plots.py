@@ -32,7 +32,7 @@ import numpy as np
 from atari_dqn.config import make_config
 from atari_dqn.envs.games import display_name
 from atari_dqn.config import is_minatar
-from atari_dqn.envs.scores import minatar_scores, reference_scores
+from atari_dqn.envs.scores import minatar_scores, pqn_scores, reference_scores
 from atari_dqn.files import write_text
 from atari_dqn.runs.rundata import RunData
 from atari_dqn.views.statistics import MOVING_AVERAGE_EPISODES, moving_average, seed_band
@@ -167,6 +167,7 @@ def _plot_game(game: str, runs: list[RunData], out_dir: Path, warn) -> list[Path
                             label="95% confidence interval")
         data["groups"].append(entry)
     data["dopamine"] = _dopamine_lines(ax, game, runs, last_frame, xs)
+    data["pqn_published"] = _pqn_points(ax, game, runs)
     top = max([float(np.nanmax(r.episodes["score"])) for r in runs if len(r.episodes["score"])] +
               [max(np.asarray(d["mean"]) + np.asarray(d["std"])) for d in (data["dopamine"] or {}).values()] +
               [1.0])
@@ -344,6 +345,20 @@ def _dopamine_lines(ax, game: str, runs: list[RunData], last_frame: float,
         xs.append(_millions(x))
         ax.fill_between(_millions(x), mean - std, mean + std, color="black", alpha=0.08)
         drawn[agent] = {"label": label, "frames": x.tolist(), "mean": mean.tolist(), "std": std.tolist()}
+    return drawn or None
+
+
+def _pqn_points(ax, game: str, runs: list[RunData]) -> list[dict[str, Any]] | None:
+    """CleanRL's published PQN training returns as points at their frame counts, for PQN runs (the
+    curve's readings with a 5% bar, the table's values with their standard deviation over seeds)."""
+    if not any(run.config.algorithm == "pqn" for run in runs):
+        return None
+    drawn = []
+    for row in pqn_scores(game):
+        error = 0.05 * abs(row.score) if row.approximate else (row.std or 0.0)
+        ax.errorbar([row.frames / 1e6], [row.score], yerr=[error], color="black", marker="s" if row.approximate else "D",
+                    markersize=5, linestyle="none", capsize=3, label=f"{row.label} ({row.seeds} seeds)")
+        drawn.append({"label": row.label, "frames": row.frames, "score": row.score, "error": error})
     return drawn or None
 
 
