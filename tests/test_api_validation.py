@@ -55,7 +55,7 @@ def cli_line(capsys, *argv) -> str:
     (dict(epsilon="0.1"), "epsilon: expected a number, got str '0.1'"),
     (dict(seed=-1), "seed: must be in [0, 2147483647], got -1"),
     (dict(seed="1"), "seed: expected a whole number (int), got str '1'"),
-    (dict(protocol="nature2"), "protocol: 'nature2' is not one of nature, sticky, atari100k, minatar"),
+    (dict(protocol="nature2"), "protocol: 'nature2' is not one of nature, sticky, atari100k, minatar, pqn"),
     (dict(on_episode="print"), "on_episode: expected a function of (index, score, length_frames), got str"),
 ])
 def test_evaluate_refuses_bad_settings_before_playing(policy, nothing_played, kwargs, message):

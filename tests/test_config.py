@@ -124,6 +124,7 @@ UNITLESS_INTS = {
     "eval_episodes",  # episodes
     "periodic_eval_episodes",  # episodes
     "c51_atoms", "qr_quantiles",  # points of a return distribution
+    "pqn_epochs", "pqn_minibatches",  # passes over a rollout, and the minibatches of each pass
     "iqn_tau_samples", "iqn_target_tau_samples", "iqn_acting_tau_samples",  # fractions tau per state
     "iqn_embedding_dim",  # cosine features
     "hidden_units",  # units of a layer

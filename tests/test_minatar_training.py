@@ -261,12 +261,15 @@ def test_a_stopped_and_resumed_minatar_run_equals_an_uninterrupted_one_bit_for_b
 @pytest.mark.parametrize("agent", MINATAR_AGENTS)
 def test_every_minatar_agent_trains_resumes_and_evaluates(tmp_path, cpu, agent):
     from atari_dqn import api
+    from atari_dqn.runs.start import loop_class
 
-    config = small(agent, total_frames=700, replay_start_steps=200)
-    Trainer(config, tmp_path / "run", cpu, progress=False, tensorboard=False).run()
-    resumed = Trainer.resume(tmp_path / "run", cpu, total_frames=900, progress=False, tensorboard=False)
+    rollouts = dict(num_envs=4, pqn_rollout_steps=16, pqn_minibatches=2) if agent == "pqn-minatar" else {}
+    config = small(agent, total_frames=700, replay_start_steps=200, **rollouts)
+    loop = loop_class(config)  # PQN's agent trains in its rollout loop
+    loop(config, tmp_path / "run", cpu, progress=False, tensorboard=False).run()
+    resumed = loop.resume(tmp_path / "run", cpu, total_frames=900, progress=False, tensorboard=False)
     resumed.run()
-    assert resumed.counters.steps == 900 and resumed.counters.updates > 0
+    assert resumed.counters.steps == config.replace(total_frames=900).run_steps and resumed.counters.updates > 0
     policy = api.load_policy(tmp_path / "run")
     result = api.evaluate(policy, episodes=2)
     assert len(result.scores) == 2 and all(np.isfinite(result.scores))

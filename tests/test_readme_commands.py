@@ -104,7 +104,10 @@ class Session:
             return args + ["--frames", str(self.frames[run]), "--no-progress"]
         if command == "train":
             self._fresh(args)
-            return args + ["--frames", str(TINY_FRAMES), "--no-progress"]
+            # a PQN run is whole rollouts (128 envs x 32 steps: 16,384 frames): a tiny one has 4 envs x 8 steps
+            rollouts = ["--set", "num_envs=4", "--set", "pqn_rollout_steps=8", "--set", "pqn_minibatches=2"] \
+                if "--agent" in args and args[args.index("--agent") + 1].startswith("pqn") else []
+            return args + rollouts + ["--frames", str(TINY_FRAMES), "--no-progress"]
         if command in ("eval", "export"):
             if not args[1].endswith(".safetensors"):
                 self._ensure_run(args[1])
