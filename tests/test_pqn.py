@@ -372,7 +372,8 @@ def test_the_cli_trains_pqn_and_eval_plot_inspect_and_report_read_its_run(tmp_pa
     assert len(train_rows) == 4 and all(np.isfinite(float(r[key])) for r in train_rows
                                         for key in ("loss", "mean_q", "heldout_max_q"))
     assert main(["eval", str(run), "--episodes", "1"]) == 0
-    assert "Pong: mean score" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "Pong: mean score" in out and "CleanRL PQN at 10M agent steps: 20.49 ± 0.11 (3 seeds" in out
     assert main(["plot", str(run), "--out", str(tmp_path / "plots")]) == 0
     import json
 

@@ -61,7 +61,8 @@ def _done(result) -> int:
 def cmd_eval(args: argparse.Namespace) -> int:
     from atari_dqn import api
     from atari_dqn.envs.games import display_name
-    from atari_dqn.envs.scores import DER_PUBLISHED, atari100k_reference, comparison_lines, human_normalized
+    from atari_dqn.envs.scores import (PQN_SOURCE, DER_PUBLISHED, atari100k_reference, comparison_lines,
+                                       human_normalized, pqn_scores)
     from atari_dqn.files import check_writable
     from atari_dqn.runs.evaluate import EvalInterrupted, eval_settings, evaluate_run
     from atari_dqn.runs.progress import EpisodeLines
@@ -99,6 +100,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
     print(f"mean {result.mean:.1f} ± {result.std:.1f}")
     for line in comparison_lines(result.mean, config.game):
         print(line)
+    if config.algorithm == "pqn":
+        for row in pqn_scores(config.game):
+            spread = f" ± {row.std:g}" if row.std is not None else ""
+            print(f"{row.label}{spread} ({row.seeds} seeds, training returns, CleanRL's settings; see {PQN_SOURCE})")
     if result.protocol["name"] == "atari100k" and (der := atari100k_reference(config.game)) is not None:
         print(f"{DER_PUBLISHED} after 100k agent steps: {der.der:g} (mean of {der.der_runs} runs); "
               f"human-normalized {human_normalized(der.der, der):.1f}%")
