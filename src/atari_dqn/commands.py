@@ -103,7 +103,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if config.algorithm == "pqn":
         for row in pqn_scores(config.game):
             spread = f" ± {row.std:g}" if row.std is not None else ""
-            print(f"{row.label}{spread} ({row.seeds} seeds, training returns, CleanRL's settings; see {PQN_SOURCE})")
+            print(f"{row.label}{spread} ({row.seeds} seeds, training returns, CleanRL's settings; {PQN_SOURCE})")
     if result.protocol["name"] == "atari100k" and (der := atari100k_reference(config.game)) is not None:
         print(f"{DER_PUBLISHED} after 100k agent steps: {der.der:g} (mean of {der.der_runs} runs); "
               f"human-normalized {human_normalized(der.der, der):.1f}%")

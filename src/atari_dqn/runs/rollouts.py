@@ -116,7 +116,7 @@ class RolloutTrainer(RunLoop):
         next_checkpoint = self._next_multiple(c.checkpoint_period_frames)
         last_log_time, last_log_frames = time.monotonic(), self.frames
 
-        with StopFlag() as stop:
+        with StopFlag("a checkpoint once this rollout's update is done") as stop:
             while n.steps < stop_steps and not stop:
                 self._collect()
                 self._learn()

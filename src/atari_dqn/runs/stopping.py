@@ -32,7 +32,8 @@ class TrainResult:
 class StopFlag:
     """Set by SIGINT/SIGTERM; the loop checks it once per iteration and stops cleanly."""
 
-    def __init__(self) -> None:
+    def __init__(self, saving: str = "a checkpoint (replay memory included, which can take a minute)") -> None:
+        self.saving = saving  # what the first signal's line says is saved
         self.signal_name: str | None = None
         self._previous: dict[int, Any] = {}
 
@@ -45,8 +46,8 @@ class StopFlag:
         name = signal.Signals(signum).name
         if self.signal_name is None:
             # on a terminal the progress bar holds the cursor: start a line of our own
-            print(f"{chr(10) if sys.stderr.isatty() else ''}{name}: stopping at the end of this step and saving a checkpoint (replay memory included, "
-                  f"which can take a minute); a second {name} is safe", file=sys.stderr, flush=True)
+            print(f"{chr(10) if sys.stderr.isatty() else ''}{name}: stopping at the end of this step and saving {self.saving}; "
+                  f"a second {name} is safe", file=sys.stderr, flush=True)
         else:
             print(f"{name}: still saving the checkpoint; the run ends as soon as it is written "
                   f"(nothing is lost by waiting)", file=sys.stderr, flush=True)

@@ -1,9 +1,11 @@
-"""The training loop: wires env, replay memory and agent together and decides when things happen.
+"""The DQN training loop: wires env, replay memory and agent together and decides when things happen.
 
 Each iteration steps all K envs once (K agent steps), stores the transitions, starts new
 episodes where one ended (seeded, so each episode can be replayed), then runs however many
 updates are due so that there are `period_updates` updates (1 for Nature DQN) per
-`update_period_steps` agent steps in total, whatever K is. No algorithm lives here.
+`update_period_steps` agent steps in total, whatever K is. No algorithm lives here. What both
+loops share (the envs' episodes, metrics, checkpoints) is `loop.RunLoop`; PQN's rollout loop is
+`rollouts.py`.
 """
 
 from __future__ import annotations
