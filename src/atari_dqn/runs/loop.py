@@ -19,7 +19,9 @@ from atari_dqn.learning.schedules import training_epsilon
 from atari_dqn.runs import checkpoint, rundir
 from atari_dqn.runs.evaluate import periodic_evaluation
 from atari_dqn.runs.metrics import MetricsWriter
+from atari_dqn.runs.progress import Progress
 from atari_dqn.runs.state import Counters, action_log_width, capture
+from atari_dqn.runs.stopping import StopFlag, TrainResult
 
 
 class RunLoop:
@@ -130,6 +132,21 @@ class RunLoop:
                                                 "protocol": self.protocol.to_dict()})
         except OSError as e:
             raise checkpoint.write_failed(self.run_dir, e.filename or str(self.run_dir / rundir.MODEL_FILE), e) from None
+
+    def _end(self, stop: StopFlag, progress: Progress | None, epsilon: float, total_steps: int) -> TrainResult:
+        """Close the progress line; at the run's end or on a stop signal save everything (`finish`) and,
+        when stopped, say how to resume; what the run returns."""
+        n, stopped = self.counters, bool(stop)
+        if progress is not None:
+            progress.update(self.frames, self.recent_mean, epsilon, force=True)
+            progress.close()
+        if stopped or n.steps >= total_steps:
+            self.finish()
+        if stopped:
+            print(f"stopped by {stop.signal_name} at {self.frames:,} frames; checkpoint saved. "
+                  f"Resume with: atari-dqn train --resume {self.run_dir}", flush=True)
+        return TrainResult(self.frames, n.steps, n.updates, n.episodes, stopped, self.run_dir,
+                           stop.signal_name if stopped else None)
 
     def finish(self) -> None:
         """Save the checkpoint and the model file, close files and the env."""

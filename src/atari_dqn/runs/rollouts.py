@@ -134,17 +134,7 @@ class RolloutTrainer(RunLoop):
                 if progress is not None:
                     progress.update(self.frames, self.recent_mean, self.epsilon())
 
-            stopped = bool(stop)
-            if progress is not None:
-                progress.update(self.frames, self.recent_mean, self.epsilon(), force=True)
-                progress.close()
-            if stopped or n.steps >= total_steps:
-                self.finish()
-            if stopped:
-                print(f"stopped by {stop.signal_name} at {self.frames:,} frames; checkpoint saved. "
-                      f"Resume with: atari-dqn train --resume {self.run_dir}", flush=True)
-        return TrainResult(self.frames, n.steps, n.updates, n.episodes, stopped, self.run_dir,
-                           stop.signal_name if stopped else None)
+            return self._end(stop, progress, self.epsilon(), total_steps)
 
     def _collect(self) -> None:
         """One rollout: every env acts `pqn_rollout_steps` times; the targets' inputs are kept."""

@@ -172,17 +172,7 @@ class Trainer(RunLoop):
                     progress.update(self.frames, self.recent_mean, epsilon)
 
             self.obs, self.lives = obs, lives
-            stopped = bool(stop)
-            if progress is not None:
-                progress.update(self.frames, self.recent_mean, epsilon, force=True)
-                progress.close()
-            if stopped or n.steps >= total_steps:
-                self.finish()
-            if stopped:
-                print(f"stopped by {stop.signal_name} at {self.frames:,} frames; checkpoint saved. "
-                      f"Resume with: atari-dqn train --resume {self.run_dir}", flush=True)
-        return TrainResult(self.frames, n.steps, n.updates, n.episodes, stopped, self.run_dir,
-                           stop.signal_name if stopped else None)
+            return self._end(stop, progress, epsilon, total_steps)
 
     def _learn_due(self) -> None:
         """As many updates as are due at the paper's replay ratio for the agent steps stored so far."""
