@@ -30,12 +30,12 @@ from atari_dqn.errors import UserError
 from atari_dqn.runs.evaluate import EvalResult
 from atari_dqn.runs.policy import Policy, describe_network, load_policy
 from atari_dqn.runs.rundir import default_run_dir
-from atari_dqn.runs.start import resume, run_directory_kind, start_line, train
+from atari_dqn.runs.start import resume, resume_seeds, run_directory_kind, start_line, train, train_seeds
 from atari_dqn.runs.stopping import TrainResult
 
 __all__ = ["Config", "EvalResult", "Policy", "TrainResult", "UserError", "default_run_dir", "describe_network",
-           "evaluate", "load_policy", "make_config", "resolve_device", "resume", "run_directory_kind", "start_line",
-           "train"]
+           "evaluate", "load_policy", "make_config", "resolve_device", "resume", "resume_seeds", "run_directory_kind",
+           "start_line", "train", "train_seeds"]
 
 resolve_device = checks.device
 

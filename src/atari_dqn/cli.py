@@ -93,11 +93,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=_frame_count,
                    help="training length in emulator frames, e.g. 10M (default: the paper's 200M)")
     p.add_argument("--seed", type=_seed, help="seed of every random number generator of the run (default 0)")
-    p.add_argument("--resume", type=Path, metavar="RUN_DIR",
-                   help="continue this run from its newest checkpoint (--frames may extend it)")
+    p.add_argument("--seeds", help="train several seeds as one batch in one process, e.g. 0-7 or 0,2,5: one run "
+                   "directory each, RUN_DIR/GAME-PRESET-seedN (RUN_DIR: runs), one update for all of them")
+    p.add_argument("--resume", type=Path, nargs="+", metavar="RUN_DIR",
+                   help="continue this run from its newest checkpoint (--frames may extend it); several run "
+                        "directories of one seed batch continue as a batch")
     p.add_argument("--envs", type=_positive_count, help="K environments stepped together (default: the preset's)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help=DEVICE_HELP)
-    p.add_argument("--run-dir", type=Path, help="where the run is written (default: runs/GAME-PRESET-seedN)")
+    p.add_argument("--run-dir", type=Path, help="where the run is written (default: runs/GAME-PRESET-seedN); with "
+                   "--seeds, the folder of the batch's runs")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override any setting, e.g. --set batch_size=64 (repeatable)")
     p.add_argument("--force", action="store_true", help="start afresh even if the run directory exists")

@@ -22,7 +22,14 @@ def cmd_train(args: argparse.Namespace) -> int:
     overrides = parse_overrides(args.overrides)
     if args.game is not None:  # else the agent's own game: DemonAttack, or MinAtar's Breakout for its agents
         overrides["game"] = args.game
-    overrides["seed"] = 0 if args.seed is None else args.seed
+    seeds = None
+    if args.seeds is not None:
+        from atari_dqn.runs.seeds import parse_seeds
+
+        if args.seed is not None:
+            raise UserError("--seed and --seeds: give one of them")
+        seeds = parse_seeds(args.seeds)
+    overrides["seed"] = seeds[0] if seeds else 0 if args.seed is None else args.seed
     for flag, key, value in (("--frames", "total_frames", args.frames), ("--envs", "num_envs", args.envs)):
         if value is None:
             continue
@@ -31,6 +38,10 @@ def cmd_train(args: argparse.Namespace) -> int:
         overrides[key] = value
     config = api.make_config("nature" if args.preset is None else args.preset, **overrides)
     where = device(args.device)  # checked before the run directory is touched
+    if seeds is not None:
+        results = api.train_seeds(config, seeds, args.run_dir, device=where, force=args.force,
+                                  progress=not args.no_progress, log=lambda line: print(line, flush=True))
+        return _done_all(results)
     run_dir = args.run_dir or api.default_run_dir(config)
     return _done(api.train(config, run_dir, device=where, force=args.force, progress=not args.no_progress,
                            log=lambda line: print(line, flush=True)))
@@ -40,12 +51,16 @@ def _resume(args: argparse.Namespace) -> int:
     from atari_dqn import api
 
     given = [flag for flag, value in (("--game", args.game), ("--agent", args.preset), ("--seed", args.seed),
+                                      ("--seeds", args.seeds),
                                       ("--envs", args.envs), ("--run-dir", args.run_dir), ("--set", args.overrides),
                                       ("--force", args.force or None)) if value not in (None, [])]
     if given:
         raise UserError(f"--resume continues a run with its own settings; drop {', '.join(given)} "
                         f"(only --frames, --device and --no-progress may be given)")
-    return _done(api.resume(args.resume, total_frames=args.frames, device=device(args.device),
+    if len(args.resume) > 1:
+        return _done_all(api.resume_seeds(args.resume, total_frames=args.frames, device=device(args.device),
+                                          progress=not args.no_progress))
+    return _done(api.resume(args.resume[0], total_frames=args.frames, device=device(args.device),
                             progress=not args.no_progress))
 
 
@@ -56,6 +71,12 @@ def _done(result) -> int:
         print(f"done: {result.frames:,} frames, {result.updates:,} updates, {result.episodes:,} episodes; "
               f"model in {result.run_dir / 'model.safetensors'}", flush=True)
     return result.exit_code
+
+
+def _done_all(results) -> int:
+    """`_done` for each run of a seed batch; the batch's exit code (they stop together)."""
+    codes = [_done(result) for result in results]
+    return max(codes)
 
 
 def cmd_eval(args: argparse.Namespace) -> int:

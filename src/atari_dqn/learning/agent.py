@@ -56,15 +56,22 @@ def epsilon_greedy(network: QNetwork, observations: np.ndarray, epsilon: float, 
     IQN draws its K acting taus so too. The forward pass is skipped when every env explores (the
     random start of training).
     """
-    count = len(observations)
-    explore = rng.random(count) < epsilon
-    actions = rng.integers(0, network.num_actions, size=count)
-    if network.stochastic:
-        network.resample(generator)
+    explore, actions = exploration(network, len(observations), epsilon, rng, generator)
     if not explore.all():
         greedy = network(torch.as_tensor(observations, device=device)).argmax(dim=1).cpu().numpy()
         actions = np.where(explore, actions, greedy)
     return actions
+
+
+def exploration(network: QNetwork, count: int, epsilon: float, rng: np.random.Generator,
+                generator: torch.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The random part of `epsilon_greedy`, in its order: which of `count` envs explore, their random
+    actions, and the network's fresh acting noise (noisy layers, IQN's taus) for the greedy ones."""
+    explore = rng.random(count) < epsilon
+    actions = rng.integers(0, network.num_actions, size=count)
+    if network.stochastic:
+        network.resample(generator)
+    return explore, actions
 
 
 def take(outputs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
@@ -85,6 +92,15 @@ class Learned(NamedTuple):
     loss: torch.Tensor  # the minibatch's (weighted) loss, summed over it
     mean_q: torch.Tensor  # mean Q of the taken actions
     priorities: torch.Tensor  # (B,) each sample's new priority (|y - Q(s, a)|, or its distributional loss)
+
+
+class Draws(NamedTuple):
+    """The random numbers of one update other than the noisy layers' noise: IQN's fractions, (B, N),
+    (B, N') and (B, K), each None where the value head (or the target rule) uses none."""
+
+    taus: torch.Tensor | None
+    target_taus: torch.Tensor | None
+    acting_taus: torch.Tensor | None
 
 
 class Agent:
@@ -152,35 +168,50 @@ class Agent:
 
     def _update(self, inputs: dict[str, torch.Tensor], zero_grad: bool = True) -> Learned:
         """The update of the module docstring on tensors already on the device."""
-        states, next_states, actions = inputs["states"], inputs["next_states"], inputs["actions"]
-        returns, discounts, weights = inputs["returns"], inputs["discounts"], inputs.get("weights")
-        if self.online.noisy:  # fresh noise for this update, independent in the two networks
-            self.online.reset_noise(self.generator)
-            self.target.reset_noise(self.generator)
-        value = self.value
-
-        taus = value.draw_taus(len(states), value.tau_samples, self.generator)  # IQN's N fractions; else None
-        predicted = take(self.online.outputs(states, taus), actions)  # (B, M): Z(s, a)
-        with torch.no_grad():
-            targets = self.targets(states, actions, returns, discounts, next_states)  # (B, M')
-        per_sample = value.loss(predicted, targets, taus)
-        weighted = per_sample if weights is None else weights * per_sample
-        loss = weighted.sum() if self.config.loss_reduction == "sum" else weighted.mean()
-
+        loss, learned = self.loss(inputs, self.draw(len(inputs["states"])))
         if zero_grad:
             self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if self.config.max_grad_norm > 0:
             torch.nn.utils.clip_grad_norm_(self.online.parameters(), self.config.max_grad_norm)
         self.optimizer.step()
+        return learned
+
+    def draw(self, count: int) -> Draws:
+        """The random numbers one update of `count` samples uses, from the agent's generator, in a fixed
+        order: fresh noise in the online and then the target network (noisy nets, held in their layers),
+        then IQN's N, N' and K fractions (None where the value head has none)."""
+        if self.online.noisy:  # independent in the two networks
+            self.online.reset_noise(self.generator)
+            self.target.reset_noise(self.generator)
+        value, draw = self.value, self.value.draw_taus
+        return Draws(draw(count, value.tau_samples, self.generator),
+                     draw(count, value.target_tau_samples, self.generator),
+                     draw(count, value.acting_tau_samples, self.generator)
+                     if self.config.double or value.acting_tau_samples else None)
+
+    def loss(self, inputs: dict[str, torch.Tensor], draws: Draws) -> tuple[torch.Tensor, Learned]:
+        """The minibatch's reduced loss, with the gradient to come, and what the update reports. A pure
+        function of the networks' parameters, the inputs and the draws: `stacked.py` maps it over seeds."""
+        states, actions, weights = inputs["states"], inputs["actions"], inputs.get("weights")
+        value = self.value
+        predicted = take(self.online.outputs(states, draws.taus), actions)  # (B, M): Z(s, a)
+        with torch.no_grad():
+            targets = self.targets(states, actions, inputs["returns"], inputs["discounts"], inputs["next_states"],
+                                   draws)  # (B, M')
+        per_sample = value.loss(predicted, targets, draws.taus)
+        weighted = per_sample if weights is None else weights * per_sample
+        loss = weighted.sum() if self.config.loss_reduction == "sum" else weighted.mean()
         predicted = predicted.detach()
-        return Learned(weighted.detach().sum(), value.q(predicted).mean(),
-                       value.priorities(per_sample.detach(), predicted, targets))
+        return loss, Learned(weighted.detach().sum(), value.q(predicted).mean(),
+                             value.priorities(per_sample.detach(), predicted, targets))
 
     def targets(self, states: torch.Tensor, actions: torch.Tensor, returns: torch.Tensor,
-                discounts: torch.Tensor, next_states: torch.Tensor) -> torch.Tensor:
-        """The bootstrap targets y (B, M') of the module docstring: the target rule chosen by the config."""
+                discounts: torch.Tensor, next_states: torch.Tensor, draws: Draws | None = None) -> torch.Tensor:
+        """The bootstrap targets y (B, M') of the module docstring: the target rule chosen by the config
+        (`draws`: the update's random numbers; drawn afresh when None)."""
         c, value = self.config, self.value
+        draws = self.draw(len(states)) if draws is None else draws
         if c.munchausen:  # one value per action (the config refuses a distribution with it)
             tau = c.munchausen_tau
             next_q = self.target(next_states)
@@ -189,11 +220,10 @@ class Agent:
             log_pi = F.log_softmax(self.target(states) / tau, dim=1).gather(1, actions[:, None]).squeeze(1)
             bonus = c.munchausen_alpha * (tau * log_pi).clamp(min=c.munchausen_clip, max=0.0)
             return (returns + bonus + discounts * soft_next)[:, None]
-        count, draw = len(next_states), value.draw_taus
-        next_out = self.target.outputs(next_states, draw(count, value.target_tau_samples, self.generator))
+        next_out = self.target.outputs(next_states, draws.target_taus)
         if c.double or value.acting_tau_samples:  # IQN picks a* by K fractions of its own
             chooser = self.online if c.double else self.target
-            next_q = value.q(chooser.outputs(next_states, draw(count, value.acting_tau_samples, self.generator)))
+            next_q = value.q(chooser.outputs(next_states, draws.acting_taus))
         else:
             next_q = value.q(next_out)
         return value.bootstrap(take(next_out, next_q.argmax(dim=1)), returns, discounts)
@@ -222,8 +252,10 @@ class Agent:
     # ----------------------------------------------------------------- state
     def state_dict(self) -> dict[str, Any]:
         return {
-            "online": self.online.state_dict(),
-            "target": self.target.state_dict(),
+            # copies: in a seed batch the weights are slices of stacked tensors (stacked.py), which torch.save
+            # would write whole
+            "online": {k: v.clone() for k, v in self.online.state_dict().items()},
+            "target": {k: v.clone() for k, v in self.target.state_dict().items()},
             "optimizer": self.optimizer.state_dict(),
             "rng": self.rng.bit_generator.state,
             "generator": self.generator.get_state(),

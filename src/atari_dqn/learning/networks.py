@@ -47,7 +47,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from atari_dqn.learning.noisy import NoisyLinear
-from atari_dqn.learning.patches import conv_hwc
+from atari_dqn.learning.patches import conv_hwc, is_batched
 from atari_dqn.learning.values import ScalarValue, ValueHead, make_value
 
 HIDDEN_UNITS = 512
@@ -96,8 +96,10 @@ class ConvTorso(nn.Module):
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
         if frames.dim() != 4:  # (B, history, channels, H, W): history and channels as one axis
             frames = frames.reshape(len(frames), *self.input_shape)
-        # one copy into float32 in the weights' layout, then scaled in place
-        x = frames.to(torch.float32, memory_format=self.memory_format)
+        # one copy into the weights' dtype (float32; float64 in tests) and layout, then scaled in place
+        # (a seed batch's slice inside vmap is 5-D underneath: it keeps torch's default layout)
+        layout = torch.contiguous_format if is_batched(frames) else self.memory_format
+        x = frames.to(self.convs[0].weight.dtype, memory_format=layout)
         return self.convs(x if self.scale == 1 else x.mul_(self.scale))
 
 
@@ -235,8 +237,10 @@ class DuelingHead(nn.Module):
         self.hidden_features = 2 * hidden_units
 
     def hidden(self, features: torch.Tensor) -> torch.Tensor:
-        if features.requires_grad:
-            features.register_hook(lambda grad: grad / math.sqrt(2.0))
+        if torch.is_grad_enabled():  # the same numbers forward (x - x is 0), the gradient / sqrt(2) backward;
+            # operations rather than a tensor hook, and not asked of `requires_grad`: both fail inside vmap
+            fixed = features.detach()
+            features = fixed + (features - fixed) / math.sqrt(2.0)
         return torch.cat([self.value_hidden(features), self.advantage_hidden(features)], dim=1)
 
     def values(self, hidden: torch.Tensor) -> torch.Tensor:

@@ -63,14 +63,44 @@ def unfold(x: np.ndarray, kernel: int, padding: int, scale: float = 1.0) -> np.n
     return out
 
 
+def is_batched(x: torch.Tensor) -> bool:
+    """Whether `x` is one seed's slice inside `torch.func.vmap` (a seed batch, `stacked.py`): it has no
+    memory of its own to hand to numpy."""
+    return torch._C._functorch.is_batchedtensor(x)
+
+
+@torch.library.custom_op("atari_dqn::unfold", mutates_args=())
+def unfold_op(x: torch.Tensor, kernel: int, padding: int, scale: float) -> torch.Tensor:
+    """`unfold` as a torch operator, so that vmap can map it over a seed batch (its rule below)."""
+    return torch.from_numpy(unfold(x.numpy(), kernel, padding, scale))
+
+
+@unfold_op.register_fake
+def _(x: torch.Tensor, kernel: int, padding: int, scale: float) -> torch.Tensor:
+    out_h, out_w = (size + 2 * padding - kernel + 1 for size in x.shape[-2:])
+    return x.new_empty((len(x) * out_h * out_w, x.shape[1] * kernel * kernel), dtype=torch.float32)
+
+
+@torch.library.register_vmap("atari_dqn::unfold")
+def _(info, in_dims, x: torch.Tensor, kernel: int, padding: int, scale: float):
+    """S seeds' states (S, B, C, H, W) unfolded in one call: each seed's patches (B * OH * OW, C * k * k)."""
+    x = x.movedim(in_dims[0], 0)
+    seeds = len(x)
+    patches = unfold_op(x.reshape(-1, *x.shape[2:]), kernel, padding, scale)
+    return patches.view(seeds, -1, patches.shape[-1]), 0
+
+
 def conv_hwc(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, padding: int, scale: float) -> torch.Tensor:
     """Stride-1 convolution of `x` (B, C, H, W), position-major: (B, OH * OW * filters).
 
-    uint8 input on the CPU goes through `unfold` and one matrix product; anything else through
-    torch's convolution, permuted to the same order."""
+    uint8 input on the CPU goes through `unfold` and one matrix product; anything else (and a seed
+    inside vmap) through torch's convolution, permuted to the same order."""
     filters, kernel = weight.shape[0], weight.shape[-1]
     if x.device.type == "cpu" and x.dtype == torch.uint8:
-        patches = torch.from_numpy(unfold(x.numpy(), kernel, padding, scale))
+        if is_batched(x):  # a seed inside vmap: the op's vmap rule unfolds every seed's states at once
+            patches = unfold_op(x, kernel, padding, float(scale)).to(weight.dtype)
+        else:
+            patches = torch.from_numpy(unfold(x.numpy(), kernel, padding, scale)).to(weight.dtype)
         return torch.addmm(bias, patches, weight.reshape(filters, -1).t()).view(len(x), -1)
     out = F.conv2d(x.to(weight.dtype) * scale, weight, bias, padding=padding)
     return out.permute(0, 2, 3, 1).reshape(len(x), -1)

@@ -313,16 +313,25 @@ def available_memory_bytes() -> int | None:
 HEADROOM_BYTES = 2**30  # the networks, the envs and Python itself, beside the replay memory
 
 
-def check_memory(config: Config) -> None:
-    """Refuse a replay memory this machine cannot hold: numpy reserves it lazily, so without this
-    a run would start and be killed hours later, when the memory fills up."""
-    need = memory_bytes(config.replay_capacity_steps, config.num_envs, config.frame_shape, replay=config.replay)
+def check_memory(config: Config, runs: int = 1) -> None:
+    """Refuse a replay memory this machine cannot hold (`runs` of them: a seed batch holds one per
+    seed): numpy reserves it lazily, so without this a run would start and be killed hours later,
+    when the memory fills up."""
+    one = memory_bytes(config.replay_capacity_steps, config.num_envs, config.frame_shape, replay=config.replay)
+    need = runs * one
     available = available_memory_bytes()
     if available is None or need + HEADROOM_BYTES <= available:
         return
-    per_transition = memory_bytes(10**6, 1, config.frame_shape) / 10**6
+    what = f"the replay memory of {config.replay_capacity_steps:,} transitions needs {need / 1e9:.2f} GB"
+    if runs > 1:
+        what = (f"{runs} replay memories of {config.replay_capacity_steps:,} transitions (one per seed) need "
+                f"{need / 1e9:.2f} GB")
+        if one + HEADROOM_BYTES <= available:
+            seeds = int((available - HEADROOM_BYTES) // one)
+            raise UserError(f"{what} and this machine has {available / 1e9:.2f} GB available: {seeds} seed"
+                            f"{'s' if seeds != 1 else ''} at a time fit{'s' if seeds == 1 else ''}; pass fewer --seeds")
+    per_transition = runs * memory_bytes(10**6, 1, config.frame_shape) / 10**6
     fits = int(max(0, available - HEADROOM_BYTES) * 0.9 / per_transition) // 10_000 * 10_000
     fix = (f"--set replay_capacity_steps={fits:_} fits (the paper's is 1_000_000)" if fits >= 10_000
            else "this machine cannot hold a useful replay memory")
-    raise UserError(f"the replay memory of {config.replay_capacity_steps:,} transitions needs {need / 1e9:.2f} GB "
-                    f"and this machine has {available / 1e9:.2f} GB available; free memory, or: {fix}")
+    raise UserError(f"{what} and this machine has {available / 1e9:.2f} GB available; free memory, or: {fix}")

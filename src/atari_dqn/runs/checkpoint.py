@@ -199,12 +199,13 @@ def verify_checkpoint_dir(directory: Path) -> None:
 
 
 def save_run_checkpoint(run_dir: Path, frames: int, state: dict[str, Any],
-                        write_replay: Callable[[Path], None] | None, keep: int) -> Path:
+                        write_replay: Callable[[Path], None] | None, keep: int | None) -> Path:
     """Write `checkpoints/<frames>/` (state.pt, and replay.npz if `write_replay`) atomically.
 
     Everything goes into a hidden temporary directory that is fsynced and then renamed into
     place, so a kill at any moment leaves only complete checkpoints. Older checkpoints beyond
-    the newest `keep` are deleted only after the new one is in place; a failure (a full disk)
+    the newest `keep` (None: none; a seed batch prunes once every seed has saved) are deleted only
+    after the new one is in place; a failure (a full disk)
     removes the partial directory and leaves every earlier checkpoint as it was.
     """
     root = Path(run_dir) / CHECKPOINTS_DIR
@@ -228,9 +229,15 @@ def save_run_checkpoint(run_dir: Path, frames: int, state: dict[str, Any],
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    if keep is not None:
+        prune_checkpoints(run_dir, keep)
+    return final
+
+
+def prune_checkpoints(run_dir: Path, keep: int) -> None:
+    """Delete the run's complete checkpoints beyond the newest `keep` (at least one stays)."""
     for old in complete_checkpoints(run_dir)[:-max(1, keep)]:
         shutil.rmtree(old, ignore_errors=True)
-    return final
 
 
 def load_run_checkpoint(run_dir: Path, warn: Callable[[str], None] = print) -> tuple[dict[str, Any], Path | None, Path]:

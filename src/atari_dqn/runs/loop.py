@@ -115,12 +115,14 @@ class RunLoop:
         """What writes the replay memory into a checkpoint (None: the checkpoint has none)."""
         return None
 
+    prune_checkpoints = True  # a seed batch's runs keep their older checkpoints until every seed has saved
+
     def save_checkpoint(self) -> Path:
         """Write a checkpoint directory (the loop's state, and what `_replay_writer` gives)."""
         self._check_finite()
         try:
             return checkpoint.save_run_checkpoint(self.run_dir, self.frames, capture(self), self._replay_writer(),
-                                                  keep=self.config.keep_checkpoints)
+                                                  keep=self.config.keep_checkpoints if self.prune_checkpoints else None)
         except OSError as e:  # the partial checkpoint is already removed
             raise checkpoint.write_failed(self.run_dir, f"the checkpoint at {self.frames:,} frames", e) from None
 
@@ -147,6 +149,12 @@ class RunLoop:
                   f"Resume with: atari-dqn train --resume {self.run_dir}", flush=True)
         return TrainResult(self.frames, n.steps, n.updates, n.episodes, stopped, self.run_dir,
                            stop.signal_name if stopped else None)
+
+    def close(self) -> None:
+        """Close the run's files and its env without saving anything."""
+        if hasattr(self, "metrics"):
+            self.metrics.close()
+        self.env.close()
 
     def finish(self) -> None:
         """Save the checkpoint and the model file, close files and the env."""

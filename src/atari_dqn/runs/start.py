@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Callable
 from pathlib import Path
 
@@ -43,27 +44,91 @@ def train(config: Config, run_dir: str | Path | None = None, *, device: str | to
     if not callable(log):
         raise UserError(f"log: expected a function of one line (str), got {type(log).__name__}")
     device = checks.device(device)
+    _check_new_run_dir(run_dir)
+    with RunLock(run_dir):  # refuses while another process trains here
+        _clear_for_training(run_dir, force)
+        log(start_line(config, device, run_dir))
+        for warning in config.warnings():
+            log(f"warning: {warning}")
+        return loop_class(config)(config, run_dir, device, progress=progress, tensorboard=tensorboard).run()
+
+
+def _check_new_run_dir(run_dir: Path) -> None:
+    """What `train` refuses before it takes the run's lock; then the directory exists."""
     if run_dir.exists() and not run_dir.is_dir():
         raise UserError(f"--run-dir {run_dir} is a file, not a directory")
-    created = not run_dir.exists()
-    if not created and run_directory_kind(run_dir) == "foreign":  # before the lock: it writes its pid file
+    if run_dir.exists() and run_directory_kind(run_dir) == "foreign":  # before the lock: it writes its pid file
         raise UserError(not_a_run_message(run_dir))
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise UserError(f"cannot create run directory {run_dir}: {e.strerror}") from None
-    with RunLock(run_dir):  # refuses while another process trains here
-        kind = run_directory_kind(run_dir)  # again: under the lock, what it holds stays as it is now
-        if kind == "foreign":
-            raise UserError(not_a_run_message(run_dir))
-        if kind == "run":
-            if not force:
-                raise UserError(existing_run_message(run_dir))
-            rundir.clear_run_dir(run_dir)
-        log(start_line(config, device, run_dir))
+
+
+def _clear_for_training(run_dir: Path, force: bool) -> None:
+    """Under the run's lock: refuse a run already there unless `force`, which clears it."""
+    kind = run_directory_kind(run_dir)  # again: under the lock, what it holds stays as it is now
+    if kind == "foreign":
+        raise UserError(not_a_run_message(run_dir))
+    if kind == "run":
+        if not force:
+            raise UserError(existing_run_message(run_dir))
+        rundir.clear_run_dir(run_dir)
+
+
+def seed_run_dirs(config: Config, seeds: list[int], parent: Path | None = None) -> list[Path]:
+    """Where a seed batch's runs go: PARENT/GAME-PRESET-seedN (PARENT: `runs`), as a sweep lays them out."""
+    parent = Path("runs") if parent is None else parent
+    return [parent / rundir.default_run_dir(config.replace(seed=seed)).name for seed in seeds]
+
+
+def train_seeds(config: Config, seeds: list[int], parent: str | Path | None = None, *,
+                device: str | torch.device = "auto", force: bool = False, progress: bool = True,
+                tensorboard: bool = True, log: Log = _quiet) -> list[TrainResult]:
+    """Train runs of `config` for each of `seeds` in one process, as a batch (`runs/seeds.py`), into
+    `seed_run_dirs(config, seeds, parent)`; each directory is checked, locked and forced as `train`'s."""
+    from atari_dqn.runs.seeds import SeedBatch, refuse
+
+    config = checks.config(config)
+    parent = None if parent is None else checks.path(parent, "run_dir")
+    device = checks.device(device)
+    refuse(config, device, len(seeds))
+    configs = [checks.config(config.replace(seed=seed)) for seed in seeds]
+    run_dirs = seed_run_dirs(config, seeds, parent)
+    for run_dir in run_dirs:
+        _check_new_run_dir(run_dir)
+    with contextlib.ExitStack() as locks:
+        for run_dir in run_dirs:
+            locks.enter_context(RunLock(run_dir))
+        for run_dir in run_dirs:
+            _clear_for_training(run_dir, force)
+        log(start_line(config, device, run_dirs[0]).replace(
+            f"run directory {run_dirs[0]}",
+            f"{len(seeds)} seeds as one batch ({', '.join(map(str, seeds))}), run directories "
+            f"{run_dirs[0].parent / run_dirs[0].name.rsplit('-seed', 1)[0]}-seed{{{','.join(map(str, seeds))}}}"))
         for warning in config.warnings():
             log(f"warning: {warning}")
-        return loop_class(config)(config, run_dir, device, progress=progress, tensorboard=tensorboard).run()
+        return SeedBatch.start(configs, run_dirs, device, progress=progress, tensorboard=tensorboard).run()
+
+
+def resume_seeds(run_dirs: list[str | Path], *, total_frames: int | None = None, device: str | torch.device = "auto",
+                 progress: bool = True, tensorboard: bool = True) -> list[TrainResult]:
+    """Continue the runs of a seed batch together, from the newest checkpoint they all have, exactly."""
+    from atari_dqn.runs.seeds import SeedBatch
+
+    paths = [checks.path(d, "run_dir") for d in run_dirs]
+    if len(set(map(Path.resolve, paths))) != len(paths):
+        raise UserError("--resume names one run directory twice")
+    if total_frames is not None:
+        total_frames = checks.frame_count(total_frames, "total_frames")
+    for run_dir in paths:
+        _check_resumable(run_dir)
+    device = checks.device(device)
+    with contextlib.ExitStack() as locks:
+        for run_dir in paths:
+            locks.enter_context(RunLock(run_dir))
+        return SeedBatch.resume(paths, device, total_frames=total_frames, progress=progress,
+                                tensorboard=tensorboard).run()
 
 
 def loop_class(config: Config) -> type[Trainer] | type[RolloutTrainer]:
@@ -104,6 +169,16 @@ def resume(run_dir: str | Path, *, total_frames: int | None = None, device: str 
     if total_frames is not None:
         total_frames = checks.frame_count(total_frames, "total_frames")
     progress, tensorboard = checks.flag(progress, "progress"), checks.flag(tensorboard, "tensorboard")
+    _check_resumable(run_dir)
+    device = checks.device(device)
+    with RunLock(run_dir):
+        loaded = load_run_checkpoint(run_dir)
+        config = state_config(loaded[0], loaded[2] / STATE_FILE)
+        return loop_class(config).resume(run_dir, device, total_frames=total_frames, progress=progress,
+                                         tensorboard=tensorboard, loaded=loaded).run()
+
+
+def _check_resumable(run_dir: Path) -> None:
     if run_dir.exists() and not run_dir.is_dir():
         raise UserError(f"--resume {run_dir} is a file, not a run directory")
     if not run_dir.is_dir():
@@ -111,12 +186,6 @@ def resume(run_dir: str | Path, *, total_frames: int | None = None, device: str 
     if run_directory_kind(run_dir) == "foreign":
         raise UserError(f"--resume: {run_dir} is not an atari-dqn run directory (no config.json atari-dqn wrote, "
                         f"no atari-dqn checkpoint or model): there is nothing here to resume")
-    device = checks.device(device)
-    with RunLock(run_dir):
-        loaded = load_run_checkpoint(run_dir)
-        config = state_config(loaded[0], loaded[2] / STATE_FILE)
-        return loop_class(config).resume(run_dir, device, total_frames=total_frames, progress=progress,
-                                         tensorboard=tensorboard, loaded=loaded).run()
 
 
 # Names a directory may hold and still be trained into as if empty: the run lock's pid file, and
