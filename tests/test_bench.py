@@ -97,3 +97,25 @@ def test_bench_of_pqn_sets_its_loop_against_its_rollout_bound_and_the_nature_loo
     assert report["train_frames_per_s"] == pytest.approx(4 * report["train_steps_per_s"])
     assert report["train_frames_per_s_over_nature"] == pytest.approx(
         report["train_frames_per_s"] / report["nature_train_frames_per_s"])
+
+
+def test_bench_of_seed_batches_sets_each_batch_against_one_run(capsys):
+    pytest.importorskip("minatar", reason="the MinAtar extra (pip install atari-dqn[minatar])")
+    assert main(["bench", "--agent", "minatar-dqn", "--seeds", "1,2", "--seconds", "0.2", "--device", "cpu",
+                 "--json"]) == 0
+    out, err = capsys.readouterr()
+    report = json.loads(out)
+    assert err.splitlines()[0].startswith("bench: minatar-dqn on minatar/breakout, seeds as a batch of 1, 2")
+    for count in (1, 2):
+        assert report[f"seeds_{count}_update_over_single"] == pytest.approx(
+            count * report[f"seeds_{count}_updates_per_s_per_seed"] / report["single_updates_per_s"])
+        assert report[f"seeds_{count}_train_over_single"] == pytest.approx(
+            count * report[f"seeds_{count}_train_frames_per_s_per_seed"] / report["single_train_frames_per_s"])
+        assert report[f"seeds_{count}_train_frames_per_s_per_seed"] > 0
+
+
+def test_bench_of_seeds_refuses_what_cannot_be_a_batch(capsys):
+    assert main(["bench", "--agent", "pqn", "--game", "pong", "--seeds", "2", "--seconds", "0.2"]) != 0
+    assert "--seeds trains the replay agents only" in capsys.readouterr().err
+    assert main(["bench", "--agent", "minatar-dqn", "--seeds", "0", "--seconds", "0.2"]) != 0
+    assert "expected batch sizes" in capsys.readouterr().err

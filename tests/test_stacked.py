@@ -132,3 +132,27 @@ def test_agents_of_different_configs_are_refused():
     with pytest.raises(ValueError, match="share their config"):
         StackedAgents([Agent(4, family_config("minatar-dqn", 0), CPU),
                        Agent(4, family_config("minatar-dqn", 1).replace(learning_rate=1.0), CPU)])
+
+
+@pytest.mark.parametrize("family", ["minatar-dqn", "der"])
+def test_in_float32_the_batch_stays_within_rounding_of_the_separate_updates(family):
+    """float32 sums the batched products (one bmm for S seeds) in another order than S separate mm:
+    each weight may differ by a few float32 ulps per update (2^-24 relative, about 6e-8, through the
+    dozen operations of a forward and backward). After 5 updates at these learning rates the weights
+    (of size about 0.1) agree to 1e-6, 10 to 100 ulps; a wrong update differs by the step itself, lr
+    times a normalised gradient: above 1e-5 for every seed."""
+    num_actions = 4
+    configs = [family_config(family, seed) for seed in range(SEEDS)]
+    agents = [Agent(num_actions, c, CPU) for c in configs]
+    alone = copy.deepcopy(agents)
+    stacked = StackedAgents(agents)
+    for update in range(5):
+        minibatches = batches(configs[0], num_actions, update, False)
+        for b in minibatches:
+            b.returns, b.discounts = b.returns.astype(np.float32), b.discounts.astype(np.float32)
+        stacked.learn(minibatches)
+        for s, agent in enumerate(alone):
+            agent.learn(minibatches[s])
+    for agent, single in zip(agents, alone):
+        for p, q in zip(agent.online.parameters(), single.online.parameters()):
+            torch.testing.assert_close(p, q, rtol=0, atol=1e-6)

@@ -274,7 +274,7 @@ def test_stopping_the_driver_checkpoints_the_running_run_and_the_same_command_fi
     out = tmp_path / "sweep"
     args = [sys.executable, "-c", "import sys; from atari_dqn.cli import main; sys.exit(main(sys.argv[1:]))",
             "sweep", "--games", "catch", "--agents", "nature", "--seeds", "0", "--frames", "12000", *SMALL_ARGS,
-            "--out", str(out)]
+            "--set", "torso=data-efficient", "--out", str(out)]  # DER's small torso: the sweep's stop, not the network
     driver = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     run_dir = out / "catch-nature-seed0"
     deadline = time.monotonic() + 180

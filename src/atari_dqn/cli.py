@@ -196,6 +196,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help=DEVICE_HELP)
     p.add_argument("--seconds", type=_positive_seconds, default=10.0,
                    help="seconds spent on each measurement (default 10)")
+    p.add_argument("--seeds", metavar="S", help="seed batches to time against one run instead, e.g. 8 or 1,2,4,8: "
+                   "updates/s and train frames/s of each seed, and the gain over single runs")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     for action in sub._choices_actions:  # each command's --help opens with what it does
         sub.choices[action.dest].description = sub.choices[action.dest].description or action.help[0].upper() + \

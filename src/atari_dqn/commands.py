@@ -310,6 +310,23 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from atari_dqn.runs.bench import format_report, run_bench
 
     game = normalize_game(args.game) if args.game is not None else make_config(args.preset).game
+    if args.seeds is not None:
+        from atari_dqn.runs.bench import run_seeds_bench
+        from atari_dqn.runs.seeds import refuse
+
+        try:
+            counts = [int(part) for part in args.seeds.split(",")]
+        except ValueError:
+            counts = []
+        if not counts or min(counts) < 1:
+            raise UserError(f"--seeds {args.seeds!r}: expected batch sizes like 8 or 1,2,4,8")
+        where = device(args.device)
+        config = make_config(args.preset, {"game": game})
+        refuse(config, where, max(counts))
+        report = run_seeds_bench(args.preset, game, counts, device=where, seconds=args.seconds,
+                                 log=lambda line: print(line, file=sys.stderr, flush=True))
+        print(json.dumps(report, indent=2) if args.json else format_report(report))
+        return 0
     report = run_bench(game, device=device(args.device), num_envs=args.envs,
                        seconds=args.seconds, preset=args.preset,
                        log=lambda line: print(line, file=sys.stderr, flush=True))  # stdout: the report alone

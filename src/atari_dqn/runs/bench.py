@@ -316,12 +316,78 @@ def run_pqn_bench(config: Config, *, device: torch.device, seconds: float,
     return report
 
 
+def batch_train_steps_per_s(config: Config, seeds: int, device: torch.device, seconds: float,
+                            warmup_steps: int = 2_000) -> float:
+    """`train_steps_per_s` of a seed batch (`runs/seeds.py`): agent steps per second of each seed."""
+    from pathlib import Path
+
+    from atari_dqn.runs.seeds import SeedBatch
+
+    loop_config = config.replace(replay_capacity_steps=100_000, replay_start_steps=warmup_steps,
+                                 batch_size=min(config.batch_size, warmup_steps), total_frames=10**12,
+                                 eval_period_frames=0, checkpoint_period_frames=10**12, heldout_states=100)
+    with tempfile.TemporaryDirectory() as tmp:
+        batch = SeedBatch.start([loop_config.replace(seed=s) for s in range(seeds)],
+                                [Path(tmp) / f"seed{s}" for s in range(seeds)], device, progress=False,
+                                tensorboard=False)
+        try:
+            lead = batch.trainers[0]
+            batch.run(until_steps=warmup_steps + 200)
+            start_steps, start = lead.counters.steps, time.perf_counter()
+            step = max(200, int(50 * config.num_envs))
+            while time.perf_counter() - start < seconds:
+                batch.run(until_steps=lead.counters.steps + step)
+            return (lead.counters.steps - start_steps) / (time.perf_counter() - start)
+        finally:
+            batch.close()
+
+
+def run_seeds_bench(preset: str, game: str | None, counts: list[int], *, device: torch.device, seconds: float,
+                    log: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Seeds as a batch against one run, in one sitting: for each S of `counts`, the update of S
+    stacked agents (`learning/stacked.py`) and the whole batch loop, as updates/s and train frames/s
+    of each seed, and their ratio to a single run's (S = 1 without stacking)."""
+    from atari_dqn.learning.stacked import StackedAgents
+
+    say = log or (lambda line: None)
+    config = make_config(preset, {} if game is None else {"game": game})
+    rng = np.random.default_rng(0)
+    report: dict[str, Any] = {"agent": preset, "game": config.game, "device": str(device), "torch": torch.__version__,
+                              "torch_threads": torch.get_num_threads(), "cpu_count": os.cpu_count(),
+                              "batch_size": config.batch_size}
+    say(f"bench: {preset} on {config.game}, seeds as a batch of {', '.join(map(str, counts))} against one run, "
+        f"{device}; about {seconds:g} s a measurement")
+    replay = _random_replay(config, 20_000, 5_000, rng)
+    probe = make_env(config, 1)
+    num_actions = probe.num_actions
+    probe.close()
+    batches = [replay.sample(config.batch_size) for _ in range(8 * max(counts))]
+    sync = torch.cuda.synchronize if device.type == "cuda" else None
+
+    say("  measuring one run's update and loop")
+    single = Agent(num_actions, config, device)
+    report["single_updates_per_s"] = _rate(lambda: (single.learn(batches[0]), 1)[1], seconds, sync=sync)
+    report["single_train_frames_per_s"] = train_steps_per_s(config, device, seconds) * config.action_repeat_frames
+    for count in counts:
+        say(f"  measuring a batch of {count}: its update, then its loop")
+        stacked = StackedAgents([Agent(num_actions, config.replace(seed=s), device) for s in range(count)])
+        chosen = batches[:count]
+        per_seed_updates = _rate(lambda: (stacked.learn(chosen), 1)[1], seconds, sync=sync)
+        frames = batch_train_steps_per_s(config, count, device, seconds) * config.action_repeat_frames
+        report[f"seeds_{count}_updates_per_s_per_seed"] = per_seed_updates
+        report[f"seeds_{count}_update_over_single"] = per_seed_updates * count / report["single_updates_per_s"]
+        report[f"seeds_{count}_train_frames_per_s_per_seed"] = frames
+        report[f"seeds_{count}_train_over_single"] = frames * count / report["single_train_frames_per_s"]
+    return report
+
+
 def format_report(report: dict[str, Any]) -> str:
     """The report as aligned `name  value` lines."""
     lines = []
     for key, value in report.items():
         text = f"{value:,.1f}" if isinstance(value, float) else str(value)
-        if key.startswith("loop_efficiency") or key in ("update_over_floor", "train_frames_per_s_over_nature"):
+        if key.startswith("loop_efficiency") or key in ("update_over_floor", "train_frames_per_s_over_nature") \
+                or key.endswith("_over_single"):
             text = f"{value:.2f}"
         elif key == "sampler_share_of_update" or key.endswith("_share_of_rollout"):
             text = f"{value:.1%}"
