@@ -1,11 +1,12 @@
 #!/usr/bin/env bash
-# The CUDA path measured in one go, in about 12 minutes, on a machine with a GPU and no network.
+# The CUDA path measured in one go, in about 16 minutes, on a machine with a GPU and no network.
 #
 #   scripts/gpu_check.sh prepare      here (with the package index): the wheels such a machine
 #                                     lacks (ale-py, gymnasium) into .gpu-wheels/, 3.5 MB
 #   scripts/gpu_check.sh [OUT_DIR]    there, in the repository root, with a CUDA build of PyTorch
 #                                     already installed: installs the wheels, runs the GPU tests,
-#                                     `bench --device cuda` for every agent and a timed 10M-frame
+#                                     `bench --device cuda` for every agent, a `--seeds 2,8` Nature
+#                                     bench of seed batches, and a timed 10M-frame
 #                                     `nature` run with 64 envs; writes OUT_DIR/gpu_check.json
 #                                     (default: $OUT, else the current directory) and the logs
 #
@@ -61,6 +62,13 @@ for agent in nature double dueling prioritized noisy mdqn c51 qrdqn iqn rainbow 
     rc=$?
     record "bench $agent" $rc $((SECONDS - start)) "$( [ $rc = 0 ] && cat "$OUT_DIR/bench-$agent.json" || echo null)"
 done
+
+# 3b. Seeds as a batch on the GPU: the Nature CNN, one run against batches of 2 and 8 (2 s a measurement).
+start=$SECONDS
+timeout 240 "${ADQN[@]}" bench --agent nature --device cuda --seeds 2,8 --seconds 2 --json > "$OUT_DIR/bench-seeds-nature.json" \
+    2> "$OUT_DIR/bench-seeds-nature.log"
+rc=$?
+record "bench nature --seeds 2,8" $rc $((SECONDS - start)) "$( [ $rc = 0 ] && cat "$OUT_DIR/bench-seeds-nature.json" || echo null)"
 
 # 4. 10M frames of nature with 64 envs (replay ratio kept: 16 updates per vector step), timed.
 RUN=/tmp/gpu-check-nature-10M

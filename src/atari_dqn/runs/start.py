@@ -95,6 +95,9 @@ def train_seeds(config: Config, seeds: list[int], parent: str | Path | None = No
     refuse(config, device, len(seeds))
     configs = [checks.config(config.replace(seed=seed)) for seed in seeds]
     run_dirs = seed_run_dirs(config, seeds, parent)
+    if len(seeds) == 1:  # a batch of one is a single run: nothing to stack
+        return [train(configs[0], run_dirs[0], device=device, force=force, progress=progress,
+                      tensorboard=tensorboard, log=log)]
     for run_dir in run_dirs:
         _check_new_run_dir(run_dir)
     with contextlib.ExitStack() as locks:
