@@ -220,3 +220,16 @@ def test_every_seed_of_a_batch_solves_catch(tmp_path):
         result = evaluate(trainer.agent.online, config, episodes=20, epsilon=0.0, seed=123)
         assert result.mean >= 0.9 * best, f"seed {config.seed}: mean return {result.mean} < 90% of {best}"
     shutil.rmtree(tmp_path, ignore_errors=True)
+
+
+def test_the_memory_check_counts_every_seeds_replay_memory_and_says_how_many_fit(tmp_path, monkeypatch):
+    from atari_dqn.learning import replay
+
+    config = catch(0, replay_capacity_steps=1_000_000)
+    one = replay.memory_bytes(1_000_000, 2)
+    monkeypatch.setattr(replay, "available_memory_bytes", lambda: 3 * one + replay.HEADROOM_BYTES + 1)
+    replay.check_memory(config, runs=3)  # three fit
+    with pytest.raises(UserError, match=r"8 replay memories .* \(one per seed\) need .* 3 seeds at a time fit"):
+        SeedBatch.start([catch(s, replay_capacity_steps=1_000_000) for s in range(8)],
+                        [tmp_path / str(s) for s in range(8)], CPU, progress=False, tensorboard=False)
+    assert not any(tmp_path.iterdir())  # refused before any run directory was written
