@@ -233,3 +233,12 @@ def test_the_memory_check_counts_every_seeds_replay_memory_and_says_how_many_fit
         SeedBatch.start([catch(s, replay_capacity_steps=1_000_000) for s in range(8)],
                         [tmp_path / str(s) for s in range(8)], CPU, progress=False, tensorboard=False)
     assert not any(tmp_path.iterdir())  # refused before any run directory was written
+
+
+def test_a_batch_of_one_seed_is_a_plain_run_in_the_batchs_layout(tmp_path):
+    from atari_dqn import api
+
+    results = api.train_seeds(catch(0, 120), [5], tmp_path, progress=False, tensorboard=False)
+    assert len(results) == 1 and results[0].run_dir == tmp_path / "Catch-nature-seed5"
+    assert json.loads(text(tmp_path / "Catch-nature-seed5" / "config.json"))["seed"] == 5
+    assert (tmp_path / "Catch-nature-seed5" / "model.safetensors").is_file()
