@@ -242,3 +242,13 @@ def test_a_batch_of_one_seed_is_a_plain_run_in_the_batchs_layout(tmp_path):
     assert len(results) == 1 and results[0].run_dir == tmp_path / "Catch-nature-seed5"
     assert json.loads(text(tmp_path / "Catch-nature-seed5" / "config.json"))["seed"] == 5
     assert (tmp_path / "Catch-nature-seed5" / "model.safetensors").is_file()
+
+
+@pytest.mark.parametrize("seeds, message", [([], "one or more different seeds"), ([1, 1], "one or more different"),
+                                            ("0-3", "expected a list of seeds"), ([-1], "seeds")])
+def test_the_api_refuses_bad_seed_lists_in_one_line(tmp_path, seeds, message):
+    from atari_dqn import api
+
+    with pytest.raises(UserError, match=message):
+        api.train_seeds(catch(0, 50), seeds, tmp_path, progress=False, tensorboard=False)
+    assert not any(tmp_path.iterdir())

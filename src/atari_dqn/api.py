@@ -4,6 +4,7 @@
 
     config = api.make_config("nature", game="Pong", total_frames=10_000_000)
     result = api.train(config, "runs/pong")          # or api.resume("runs/pong")
+    results = api.train_seeds(config, [0, 1, 2])     # one process: runs/Pong-nature-seed0 ... seed2
     policy = api.load_policy("runs/pong")            # a run, a checkpoint folder or a model file
     scores = api.evaluate(policy, episodes=30)       # the preset's protocol and epsilon
     actions = policy.act(observations)               # (K, 4, 84, 84) uint8 -> (K,) actions

@@ -90,7 +90,14 @@ def train_seeds(config: Config, seeds: list[int], parent: str | Path | None = No
     from atari_dqn.runs.seeds import SeedBatch, refuse
 
     config = checks.config(config)
+    if isinstance(seeds, (str, bytes)) or not hasattr(seeds, "__iter__"):
+        raise UserError(f"seeds: expected a list of seeds, got {type(seeds).__name__}")
+    seeds = [checks.seed(seed, "seeds") for seed in seeds]
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise UserError("seeds: expected one or more different seeds")
     parent = None if parent is None else checks.path(parent, "run_dir")
+    force, progress, tensorboard = (checks.flag(force, "force"), checks.flag(progress, "progress"),
+                                    checks.flag(tensorboard, "tensorboard"))
     device = checks.device(device)
     refuse(config, device, len(seeds))
     configs = [checks.config(config.replace(seed=seed)) for seed in seeds]
