@@ -252,3 +252,21 @@ def test_the_api_refuses_bad_seed_lists_in_one_line(tmp_path, seeds, message):
     with pytest.raises(UserError, match=message):
         api.train_seeds(catch(0, 50), seeds, tmp_path, progress=False, tensorboard=False)
     assert not any(tmp_path.iterdir())
+
+
+def test_when_one_seed_could_not_save_its_replay_memory_every_seed_refills_and_they_stay_in_step(
+        tmp_path, monkeypatch, capsys):
+    from atari_dqn.runs import train as train_module
+
+    dirs = [tmp_path / "a", tmp_path / "b"]
+    fits = checkpoint.replay_fits
+    monkeypatch.setattr(train_module.checkpoint, "replay_fits",
+                        lambda run_dir, replay: (False, "no room") if run_dir == dirs[1] else fits(run_dir, replay))
+    batch = SeedBatch.start([catch(0, 400), catch(1, 400)], dirs, CPU, progress=False, tensorboard=False)
+    batch.run(until_steps=250)
+    batch.save_checkpoints()
+    batch.close()
+    resumed = SeedBatch.resume(dirs, CPU, progress=False, tensorboard=False)
+    assert "so all of them refill first" in capsys.readouterr().out
+    assert [t.counters.learn_start_steps for t in resumed.trainers] == [250 + 200] * 2
+    assert [r.steps for r in resumed.run()] == [400, 400]

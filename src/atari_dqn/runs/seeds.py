@@ -98,8 +98,12 @@ class SeedBatch:
             raise UserError("--resume: two of these runs have the same seed")
         refuse(configs[0], device, len(configs))
         check_memory(configs[0], runs=len(configs))
-        print(f"resuming {len(run_dirs)} runs as a batch from {loaded[0][0]['counters']['steps'] * configs[0].action_repeat_frames:,}"
-              f" frames ({loaded[0][2].name})", flush=True)
+        frames = loaded[0][0]["counters"]["steps"] * configs[0].action_repeat_frames
+        refill = ""
+        if not all(replay for _, replay, _ in loaded):  # the seeds must start learning again at the same step
+            loaded = [(state, None, directory) for state, _, directory in loaded]
+            refill = "; not every seed's replay memory was saved, so all of them refill first"
+        print(f"resuming {len(run_dirs)} runs as a batch from {frames:,} frames ({loaded[0][2].name}){refill}", flush=True)
         return cls._build(lambda i: Trainer.resume(run_dirs[i], device, total_frames=total_frames, progress=False,
                                                    tensorboard=tensorboard, loaded=loaded[i], quiet=True),
                           len(run_dirs), progress)
