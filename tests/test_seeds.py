@@ -270,3 +270,13 @@ def test_when_one_seed_could_not_save_its_replay_memory_every_seed_refills_and_t
     assert "so all of them refill first" in capsys.readouterr().out
     assert [t.counters.learn_start_steps for t in resumed.trainers] == [250 + 200] * 2
     assert [r.steps for r in resumed.run()] == [400, 400]
+
+
+def test_a_batch_resolves_precision_auto_to_float32_and_refuses_bf16(tmp_path):
+    from atari_dqn import api
+
+    api.train_seeds(catch(0, 60, precision="auto"), [0, 1], tmp_path, progress=False, tensorboard=False)
+    for seed in (0, 1):
+        assert json.loads(text(tmp_path / f"Catch-nature-seed{seed}" / "config.json"))["precision"] == "fp32"
+    with pytest.raises(UserError, match="bf16 inside vmap"):
+        api.train_seeds(catch(0, 60, precision="bf16"), [0, 1], tmp_path / "bf16", progress=False, tensorboard=False)

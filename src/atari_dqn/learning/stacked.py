@@ -45,16 +45,15 @@ def batch_refusal(config: Config, device: torch.device) -> str | None:
     if config.algorithm != "dqn":
         return (f"--seeds trains the replay agents only; {config.algorithm} has a loop of its own "
                 "(run its seeds one by one)")
-    if config.precision == "bf16" or (config.precision == "auto" and device.type == "cpu"
-                                      and _native_bf16()):
-        return "--seeds trains in float32: add --set precision=fp32"
+    if config.precision == "bf16":
+        return "--seeds trains in float32 (bf16 inside vmap is not built): drop --set precision=bf16"
     return None
 
 
-def _native_bf16() -> bool:
-    from atari_dqn.learning.networks import cpu_has_bf16
-
-    return cpu_has_bf16()
+def batch_config(config: Config) -> Config:
+    """The config a seed batch trains: `precision=auto` resolved to float32 (what the batch computes in),
+    so that each run's config.json says what it ran."""
+    return config.replace(precision="fp32") if config.precision == "auto" else config
 
 
 class _Update(nn.Module):

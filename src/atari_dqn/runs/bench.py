@@ -347,10 +347,10 @@ def run_seeds_bench(preset: str, game: str | None, counts: list[int], *, device:
     """Seeds as a batch against one run, in one sitting: for each S of `counts`, the update of S
     stacked agents (`learning/stacked.py`) and the whole batch loop, as updates/s and train frames/s
     of each seed, and their ratio to a single run's (S = 1 without stacking)."""
-    from atari_dqn.learning.stacked import StackedAgents
+    from atari_dqn.learning.stacked import StackedAgents, batch_config
 
     say = log or (lambda line: None)
-    config = make_config(preset, {} if game is None else {"game": game})
+    config = batch_config(make_config(preset, {} if game is None else {"game": game}))  # the single run too
     rng = np.random.default_rng(0)
     report: dict[str, Any] = {"agent": preset, "game": config.game, "device": str(device), "torch": torch.__version__,
                               "torch_threads": torch.get_num_threads(), "cpu_count": os.cpu_count(),

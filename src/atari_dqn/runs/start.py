@@ -87,6 +87,7 @@ def train_seeds(config: Config, seeds: list[int], parent: str | Path | None = No
                 tensorboard: bool = True, log: Log = _quiet) -> list[TrainResult]:
     """Train runs of `config` for each of `seeds` in one process, as a batch (`runs/seeds.py`), into
     `seed_run_dirs(config, seeds, parent)`; each directory is checked, locked and forced as `train`'s."""
+    from atari_dqn.learning.stacked import batch_config
     from atari_dqn.runs.seeds import SeedBatch, refuse
 
     config = checks.config(config)
@@ -100,6 +101,8 @@ def train_seeds(config: Config, seeds: list[int], parent: str | Path | None = No
                                     checks.flag(tensorboard, "tensorboard"))
     device = checks.device(device)
     refuse(config, device, len(seeds))
+    if len(seeds) > 1:
+        config = batch_config(config)
     configs = [checks.config(config.replace(seed=seed)) for seed in seeds]
     run_dirs = seed_run_dirs(config, seeds, parent)
     if len(seeds) == 1:  # a batch of one is a single run: nothing to stack
