@@ -21,3 +21,12 @@ def cli_env():
 
     src = str(Path(atari_dqn.__file__).resolve().parents[1])
     return {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [src, os.environ.get("PYTHONPATH")]))}
+
+
+@pytest.fixture
+def float64():
+    """torch's default dtype float64 for the test (the seed batch's equality tests), float32 again after."""
+    before = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    yield
+    torch.set_default_dtype(before)

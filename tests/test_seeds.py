@@ -39,14 +39,6 @@ def text(path):
     return path.read_text()
 
 
-@pytest.fixture
-def float64():
-    before = torch.get_default_dtype()
-    torch.set_default_dtype(torch.float64)
-    yield
-    torch.set_default_dtype(before)
-
-
 def test_a_batch_in_float64_is_its_seeds_single_runs(tmp_path, float64):
     seeds = (0, 1)
     configs = [catch(s, replay="prioritized", noisy=True) for s in seeds]  # weights, priorities, noise

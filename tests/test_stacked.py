@@ -49,14 +49,6 @@ def batches(config, num_actions: int, seed: int, weighted: bool) -> list[Batch]:
     return out
 
 
-@pytest.fixture
-def float64():
-    before = torch.get_default_dtype()
-    torch.set_default_dtype(torch.float64)
-    yield
-    torch.set_default_dtype(before)
-
-
 @pytest.mark.parametrize("family", list(FAMILIES))
 def test_one_batched_update_is_the_separate_updates_of_each_seed(family, float64):
     num_actions = 4
