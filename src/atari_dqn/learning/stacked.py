@@ -101,6 +101,9 @@ class StackedAgents:
         self.frozen.update({f"target.{k}": v for k, v in _stack_into(targets, "parameters").items()})
         self.frozen.update({f"target.{k}": v for k, v in _stack_into(targets, "buffers").items()})
         self._update = _Update(first)
+        # what the acting forward pass reads: the online networks' stacked parameters and buffers
+        self._acting = {**self.params, **{k[len("online."):]: v for k, v in self.frozen.items()
+                                          if k.startswith("online.")}}
         self.optimizer = make_optimizer(self.params.values(), self.config)
         self._stack_optimizers()
 
@@ -116,10 +119,8 @@ class StackedAgents:
                  for a, obs in zip(self.agents, observations)]
         if all(explore.all() for explore, _ in plans):
             return [actions for _, actions in plans]
-        device = self.agents[0].device
-        buffers = {k[len("online."):]: v for k, v in self.frozen.items() if k.startswith("online.")}
-        frames = torch.as_tensor(np.stack(observations), device=device)
-        greedy = vmap(self._q)({**self.params, **buffers}, frames).argmax(dim=-1).cpu().numpy()
+        frames = torch.as_tensor(np.stack(observations), device=self.agents[0].device)
+        greedy = vmap(self._q)(self._acting, frames).argmax(dim=-1).cpu().numpy()
         return [np.where(explore, actions, best) for (explore, actions), best in zip(plans, greedy)]
 
     def _q(self, named: dict[str, torch.Tensor], frames: torch.Tensor) -> torch.Tensor:
