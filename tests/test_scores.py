@@ -86,7 +86,7 @@ def test_comparison_lines_for_unknown_game():
 def test_atari100k_table_against_the_published_der_by_hand():
     from atari_dqn.envs.scores import atari100k_reference, atari100k_table
 
-    pong, krull = atari100k_reference("pong"), atari100k_reference("krull")
+    pong = atari100k_reference("pong")
     assert (pong.random, pong.human, pong.der, pong.der_runs) == (-20.7, 14.6, -19.3, 5)
     table = atari100k_table({"pong": [-21.0, -19.0], "krull": [2665.5]})
     rows = table.splitlines()

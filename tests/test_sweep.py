@@ -228,6 +228,85 @@ def test_a_killed_worker_is_retried_and_resumes_to_the_uninterrupted_runs_number
         assert not any(scratch.rglob("*.pt")) and not node_dir().exists()
 
 
+def test_seed_batches_group_the_runs_that_differ_in_their_seed_alone(tmp_path):
+    def names(tasks):
+        return [[f"{s.agent}-{s.seed}" for s in task] for task in tasks]
+
+    specs = small_specs(tmp_path, agents=("double", "c51"), seeds=(0, 1, 2, 3), torso="data-efficient")
+    assert names(sweep.seed_batches(specs, mode="on")) == [["double-0", "double-1", "double-2", "double-3"],
+                                                           ["c51-0", "c51-1", "c51-2", "c51-3"]]
+    assert names(sweep.seed_batches(specs, mode="off")) == [[name] for name in
+                                                            names(sweep.seed_batches(specs, mode="on"))[0] +
+                                                            names(sweep.seed_batches(specs, mode="on"))[1]]
+    # auto: 8 runs in 2 slots are 2 batches of 4; in 4 slots, 4 batches of 2; in 8, each run alone
+    assert names(sweep.seed_batches(specs, slots=2)) == names(sweep.seed_batches(specs, mode="on"))
+    assert names(sweep.seed_batches(specs, slots=4)) == [["double-0", "double-1"], ["double-2", "double-3"],
+                                                         ["c51-0", "c51-1"], ["c51-2", "c51-3"]]
+    assert all(len(task) == 1 for task in sweep.seed_batches(specs, slots=8))
+    assert [len(t) for t in sweep.seed_batches(specs[:3], slots=1)] == [3]  # seeds 0-2 of double
+    # the Nature CNN on the CPU: a batch is slower (bench --seeds), so auto trains its seeds alone
+    nature = small_specs(tmp_path, agents=("nature",), seeds=(0, 1, 2))
+    assert all(len(t) == 1 for t in sweep.seed_batches(nature, slots=1))
+    assert [len(t) for t in sweep.seed_batches(nature, mode="on")] == [3]
+    # runs of other settings are other groups; what cannot be a batch goes alone, saying why when asked for
+    lines = []
+    other = small_specs(tmp_path, agents=("double",), seeds=(0,), torso="data-efficient", learning_rate=0.01)
+    pqn = small_specs(tmp_path / "p", agents=("pqn",), seeds=(0, 1), num_envs=4, pqn_rollout_steps=8,
+                      pqn_minibatches=2)
+    tasks = sweep.seed_batches(specs[:2] + other + pqn, mode="on", log=lines.append)
+    assert [len(t) for t in tasks] == [2, 1, 1, 1]
+    assert len(lines) == 1 and "pqn: one run per seed" in lines[0] and "loop of its own" in lines[0]
+    started = {specs[0].name}
+    tasks = sweep.seed_batches(specs[:2], mode="on", started=lambda s: s.name in started, log=lines.append)
+    assert [len(t) for t in tasks] == [1, 1] and "some of its runs go on from checkpoints" in lines[-1]
+    with pytest.raises(UserError, match="--batch-seeds"):
+        sweep.seed_batches(specs, mode="always")
+
+
+def test_a_seed_batch_in_a_sweep_is_one_process_and_a_killed_one_resumes_to_the_uninterrupted_batch(tmp_path):
+    """`--batch-seeds on`: the two seeds of one agent train in one Ray task (their first attempts
+    share a pid). SIGKILL of that process after the checkpoint both runs share: Ray reruns the task,
+    which resumes the batch from it, and each run ends with the weights of the batch trained straight
+    through (outside Ray)."""
+    extra = dict(frames=4_800, checkpoint_period_frames=1_600, torso="data-efficient")
+    straight = small_specs(tmp_path / "straight", agents=("double",), seeds=(0, 1), **extra)
+    assert [o["status"] for o in sweep.run_batch(straight)] == ["done", "done"]
+    out = tmp_path / "killed"
+    specs = small_specs(out, agents=("double",), seeds=(0, 1), **extra)
+    run_dirs = [Path(s.run_dir) for s in specs]
+    killed = []
+
+    def kill_after_the_first_shared_checkpoint() -> None:
+        deadline = time.monotonic() + 240
+        while time.monotonic() < deadline and not killed:
+            attempts = run_dirs[0] / sweep.ATTEMPTS_FILE
+            if all(complete_checkpoints(d) for d in run_dirs) and attempts.exists():
+                pid = json.loads(attempts.read_text().splitlines()[0])["pid"]
+                os.kill(pid, signal.SIGKILL)
+                killed.append(pid)
+            time.sleep(0.05)
+
+    killer = threading.Thread(target=kill_after_the_first_shared_checkpoint)
+    killer.start()
+    lines = []
+    result = sweep.run_sweep(specs, out, batch_seeds="on", report=False, log=lines.append)
+    killer.join()
+    assert killed, "the batch finished before it could be killed"
+    assert any("seed batches: catch double seeds 0,1" in line for line in lines), lines
+    assert sorted(o["run"] for o in result.done) == ["catch-double-seed0", "catch-double-seed1"], result
+    for run_dir, reference in zip(run_dirs, straight):
+        attempts = [json.loads(line) for line in (run_dir / sweep.ATTEMPTS_FILE).read_text().splitlines()]
+        assert [a["pid"] for a in attempts] == [killed[0], attempts[1]["pid"]] and attempts[1]["pid"] != killed[0]
+        assert 1_600 <= attempts[1]["resumed_from_frames"] < 4_800, "killed mid-run, resumed from a checkpoint"
+        ours, _, _ = load_run_checkpoint(run_dir)
+        theirs, _, _ = load_run_checkpoint(Path(reference.run_dir))
+        assert ours["counters"] == theirs["counters"]
+        for key, value in ours["agent"]["online"].items():
+            assert torch.equal(value, theirs["agent"]["online"][key]), key
+        assert json.loads((run_dir / sweep.DONE_FILE).read_text())["score"] == \
+            json.loads((Path(reference.run_dir) / sweep.DONE_FILE).read_text())["score"]
+
+
 def test_a_sweep_on_a_ray_cluster_started_apart(tmp_path):
     """`ray start --head` on 127.0.0.1 with 2 CPUs, the sweep pointed at its address with its files
     sent through Ray; then the cluster's processes are stopped."""

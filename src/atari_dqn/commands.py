@@ -273,6 +273,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     print(f"sweep of {len(specs)} run{'s' if len(specs) != 1 else ''} into {out}", flush=True)
     result = sweep.run_sweep(specs, out, ray_address=args.ray, cpus_per_run=args.cpus_per_run,
                              gpus_per_run=args.gpus_per_run, max_parallel=args.max_parallel, files=args.files,
+                             batch_seeds=args.batch_seeds,
                              log=lambda line: print(line, flush=True))
     for line in sweep.summary_lines(result):
         print(line)

@@ -84,9 +84,11 @@ def seed_run_dirs(config: Config, seeds: list[int], parent: Path | None = None) 
 
 def train_seeds(config: Config, seeds: list[int], parent: str | Path | None = None, *,
                 device: str | torch.device = "auto", force: bool = False, progress: bool = True,
-                tensorboard: bool = True, log: Log = _quiet) -> list[TrainResult]:
+                tensorboard: bool = True, log: Log = _quiet,
+                run_dirs: list[Path] | None = None) -> list[TrainResult]:
     """Train runs of `config` for each of `seeds` in one process, as a batch (`runs/seeds.py`), into
-    `seed_run_dirs(config, seeds, parent)`; each directory is checked, locked and forced as `train`'s."""
+    `seed_run_dirs(config, seeds, parent)` (or `run_dirs`, one per seed: a sweep's folders); each
+    directory is checked, locked and forced as `train`'s."""
     from atari_dqn.learning.stacked import batch_config
     from atari_dqn.runs.seeds import SeedBatch, refuse
 
@@ -104,7 +106,12 @@ def train_seeds(config: Config, seeds: list[int], parent: str | Path | None = No
     if len(seeds) > 1:
         config = batch_config(config)
     configs = [checks.config(config.replace(seed=seed)) for seed in seeds]
-    run_dirs = seed_run_dirs(config, seeds, parent)
+    if run_dirs is None:
+        run_dirs = seed_run_dirs(config, seeds, parent)
+    elif len(run_dirs) != len(seeds):
+        raise UserError(f"run_dirs: expected one run directory per seed ({len(seeds)}), got {len(run_dirs)}")
+    else:
+        run_dirs = [checks.path(d, "run_dirs") for d in run_dirs]
     if len(seeds) == 1:  # a batch of one is a single run: nothing to stack
         return [train(configs[0], run_dirs[0], device=device, force=force, progress=progress,
                       tensorboard=tensorboard, log=log)]

@@ -44,6 +44,7 @@ from atari_dqn.runs.rundir import SWEEP_DONE_FILE as DONE_FILE
 # the sweep's names, re-exported: the command line and the tests use them from here
 from atari_dqn.sweep.plan import (  # noqa: F401
     ATARI5,
+    BATCH_MODES,
     SPEC_FILE,
     RunSpec,
     default_agents,
@@ -52,9 +53,10 @@ from atari_dqn.sweep.plan import (  # noqa: F401
     plan,
     run_name,
     save_spec,
+    seed_batches,
     suite_games,
 )
-from atari_dqn.sweep.task import Transport, _last_logged_frames, _one_line, run_one  # noqa: F401
+from atari_dqn.sweep.task import Transport, _last_logged_frames, _one_line, run_batch, run_one  # noqa: F401
 
 TASK_RETRIES = 3  # times Ray reruns a run whose worker process or node was lost
 
@@ -159,16 +161,21 @@ FILES_MODES = ("auto", "shared", "ray")
 def run_sweep(specs: list[RunSpec], out: Path, *, ray_address: str | None = None, cpus_per_run: float = 1,
               gpus_per_run: float = 0, max_parallel: int | None = None, files: str = "auto",
               node_scratch: str | None = None, report: bool = True, progress_period_s: float = 10.0,
-              log=print) -> SweepResult:
+              batch_seeds: str = "auto", log=print) -> SweepResult:
     """Run every unfinished run of `specs` as a Ray task, then write the sweep's report.
 
     `files` says how the runs' files reach `out` (see `Transport`): `auto` (the default) sends them
     through Ray from the nodes that do not share `out`'s filesystem; `node_scratch` is where those
-    runs train on their nodes (default: each node's temporary directory)."""
+    runs train on their nodes (default: each node's temporary directory). `batch_seeds` (auto, on,
+    off; see `plan.seed_batches`) says where the seeds of one game and agent train as one batch, in
+    one task; batches need the runs to write into `out` themselves (`files` shared, or auto on one
+    node)."""
     import ray
 
     if files not in FILES_MODES:
         raise UserError(f"--files {files!r}: choose {', '.join(FILES_MODES)}")
+    if batch_seeds not in BATCH_MODES:
+        raise UserError(f"--batch-seeds {batch_seeds!r}: choose {', '.join(BATCH_MODES)}")
     start = time.monotonic()
     out = Path(out).resolve()
     specs = [s.inside(out) for s in specs]  # every run in SWEEP_DIR, whatever folder the command runs from
@@ -185,25 +192,39 @@ def run_sweep(specs: list[RunSpec], out: Path, *, ray_address: str | None = None
         try:
             control = ray.remote(num_cpus=0)(SweepControl).remote()
             transport = _transport(ray, out, files, node_scratch)
-            task = ray.remote(max_retries=TASK_RETRIES, retry_exceptions=False)(run_one)
+            from atari_dqn.runs import checkpoint
+
+            one = ray.remote(max_retries=TASK_RETRIES, retry_exceptions=False)(run_one)
+            batch = ray.remote(max_retries=TASK_RETRIES, retry_exceptions=False)(run_batch)
             options = {"num_cpus": cpus_per_run, "num_gpus": gpus_per_run}
             capacity = int(ray.cluster_resources().get("CPU", 1) // max(cpus_per_run, 1e-9)) or 1
-            parallel = max(1, min(max_parallel or capacity, len(todo)))
-            queue, running = list(todo), {}
+            slots = max(1, min(max_parallel or capacity, len(todo)))
+            if transport.mode != "shared" and batch_seeds != "off":
+                if batch_seeds == "on":
+                    log("--batch-seeds on: the runs travel through Ray (--files), so each seed trains alone")
+                batch_seeds = "off"
+            tasks = seed_batches(todo, mode=batch_seeds, slots=slots, log=log,
+                                 started=lambda s: bool(checkpoint.complete_checkpoints(Path(s.run_dir))))
+            if any(len(t) > 1 for t in tasks):
+                log("seed batches: " + "; ".join(f"{t[0].game} {t[0].agent} seeds {','.join(str(s.seed) for s in t)}"
+                                                 for t in tasks if len(t) > 1))
+            parallel = max(1, min(slots, len(tasks)))
+            queue, running = list(tasks), {}
             last_progress = 0.0
             totals = {s.name: _total_frames(s) for s in todo}
             try:
                 while queue or running:
                     while queue and len(running) < parallel:
-                        spec = queue.pop(0)
-                        running[task.options(**options).remote(spec, control, transport)] = spec
+                        group = queue.pop(0)
+                        ref = (one.options(**options).remote(group[0], control, transport) if len(group) == 1 else
+                               batch.options(**options).remote(group, control, transport))
+                        running[ref] = group
                     ready, _ = ray.wait(list(running), num_returns=1, timeout=1.0)
                     for ref in ready:
-                        spec = running.pop(ref)
-                        outcome = _outcome(ray, ref, spec)
-                        outcomes[outcome["status"]].append(outcome)
-                        if outcome["status"] == "failed":
-                            log(f"{spec.name}: failed: {outcome['reason']}")
+                        for outcome in _outcomes(ray, ref, running.pop(ref)):
+                            outcomes[outcome["status"]].append(outcome)
+                            if outcome["status"] == "failed":
+                                log(f"{outcome['run']}: failed: {outcome['reason']}")
                     if time.monotonic() - last_progress >= progress_period_s or not (queue or running):
                         log(_progress_line(ray, control, specs, totals, done, failed, running, queue, skipped, start))
                         last_progress = time.monotonic()
@@ -211,9 +232,9 @@ def run_sweep(specs: list[RunSpec], out: Path, *, ray_address: str | None = None
                 log("stopping the sweep: every running run saves a checkpoint "
                     f"(continue with: atari-dqn sweep --resume {out})")
                 ray.get(control.stop.remote())
-                for ref, spec in running.items():
-                    outcome = _outcome(ray, ref, spec)
-                    outcomes[outcome["status"]].append(outcome)
+                for ref, group in running.items():
+                    for outcome in _outcomes(ray, ref, group):
+                        outcomes[outcome["status"]].append(outcome)
                 return SweepResult(done, failed, stopped, skipped, None, time.monotonic() - start)
         finally:
             from atari_dqn.sweep.runstore import INCOMING_DIR
@@ -254,11 +275,14 @@ def _interrupt(signum: int, frame: Any) -> None:
     raise KeyboardInterrupt
 
 
-def _outcome(ray: Any, ref: Any, spec: RunSpec) -> dict[str, Any]:
+def _outcomes(ray: Any, ref: Any, group: list[RunSpec]) -> list[dict[str, Any]]:
+    """The outcomes of a task's runs (one run, or a seed batch's)."""
     try:
-        return ray.get(ref)
+        result = ray.get(ref)
     except Exception as e:  # the task's worker died more often than it is retried
-        return {"run": spec.name, "status": "failed", "reason": _one_line(f"{type(e).__name__}: {e}")}
+        return [{"run": spec.name, "status": "failed", "reason": _one_line(f"{type(e).__name__}: {e}")}
+                for spec in group]
+    return result if isinstance(result, list) else [result]
 
 
 def _total_frames(spec: RunSpec) -> int:
@@ -276,12 +300,14 @@ def _progress_line(ray: Any, control: Any, specs: list[RunSpec], totals: dict[st
         reports = ray.get(control.status.remote(), timeout=10)
     except Exception:  # the actor is busy or gone: the counts alone
         reports = {}
-    fps = sum(reports.get(spec.name, (0, 0.0))[1] for spec in running.values())
+    active = [spec for group in running.values() for spec in group]
+    fps = sum(reports.get(spec.name, (0, 0.0))[1] for spec in active)
     left_frames = 0
-    for spec in list(running.values()) + queue:
+    for spec in active + [spec for group in queue for spec in group]:
         left_frames += max(0, totals[spec.name] - reports.get(spec.name, (0, 0.0))[0])
     left = f"{left_frames / fps / 60:.0f} min left at that rate" if fps > 0 else "time left: not yet known"
-    return (f"sweep: {len(done) + len(skipped)}/{len(specs)} done, {len(running)} running, {len(queue)} queued, "
+    return (f"sweep: {len(done) + len(skipped)}/{len(specs)} done, {len(active)} running, "
+            f"{sum(map(len, queue))} queued, "
             f"{len(failed)} failed; {fps:,.0f} frames/s; {left}; {time.monotonic() - start:.0f} s so far")
 
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 import json
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from atari_dqn.errors import UserError
 
@@ -34,6 +34,15 @@ class RunSpec:
     @property
     def name(self) -> str:
         return Path(self.run_dir).name
+
+    def config(self) -> Any:
+        """The run's Config, as `atari-dqn train` builds it from the same game, agent, seed and settings."""
+        from atari_dqn.config import make_config
+
+        values = {**self.overrides, "game": self.game, "seed": self.seed}
+        if self.frames is not None:
+            values["total_frames"] = self.frames
+        return make_config(self.agent, values)
 
     def inside(self, sweep_dir: Path) -> "RunSpec":
         """This run with `run_dir` the absolute path of its folder in `sweep_dir`; a run that would
@@ -130,6 +139,63 @@ def plan(out: Path, games: list[str], agents: list[str], seeds: list[int], *, fr
                 specs.append(RunSpec(game, agent, seed, run_name(game, agent, seed), frames,
                                      {k: v for k, v in values.items() if k not in ("game", "total_frames")}, device))
     return specs
+
+
+# ----------------------------------------------------------------- seeds as batches
+BATCH_MODES = ("auto", "on", "off")
+
+
+def seed_batches(specs: list[RunSpec], *, mode: str = "auto", slots: int = 1,
+                 started: Callable[[RunSpec], bool] = lambda spec: False,
+                 log: Callable[[str], None] = lambda line: None) -> list[list[RunSpec]]:
+    """The sweep's tasks: lists of runs, each list trained in one process (a seed batch, `train
+    --seeds`) or, where it holds one run, alone.
+
+    A group is the runs of one game, agent and settings that differ in their seed alone. `off`: one
+    run per task. `on`: each group one batch. `auto`: batches only where the runs outnumber the
+    `slots` the sweep runs at once (on this project's 2-core CPU two one-thread runs side by side
+    beat one batch of eight, but a batch of four beats four runs queued two at a time), each group
+    split into batches of at most ceil(runs / slots) seeds; and never the Nature CNN on the CPU,
+    whose convolutions lose more inside vmap than a batch saves (`bench --seeds`). A group that
+    cannot be a batch (`refuse`: PQN, bf16, overlap_env), or whose runs are not all at the same
+    start (some resumed from checkpoints, some new), runs one by one, with a line to `log` where
+    `on` asked for it."""
+    from atari_dqn.runs.seeds import refuse
+
+    if mode not in BATCH_MODES:
+        raise UserError(f"--batch-seeds {mode!r}: choose {', '.join(BATCH_MODES)}")
+    groups: dict[str, list[RunSpec]] = {}
+    for spec in specs:
+        key = json.dumps([spec.game, spec.agent, spec.frames, spec.overrides, spec.device], sort_keys=True)
+        groups.setdefault(key, []).append(spec)
+    size = len(specs) if mode == "on" else -(-len(specs) // max(1, slots))
+    tasks: list[list[RunSpec]] = []
+    for group in groups.values():
+        why = None
+        if mode == "off" or len(group) < 2 or size < 2:
+            why = ""
+        else:
+            import torch
+
+            first = group[0]
+            config = first.config()
+            try:
+                refuse(config, torch.device(first.device), len(group))
+            except UserError as e:
+                why = str(e)
+            if why is None and mode == "auto" and first.device == "cpu" and config.torso == "nature":
+                why = ""
+            if why is None and len({started(spec) for spec in group}) > 1:
+                why = "some of its runs go on from checkpoints and some start anew"
+        if why is not None:
+            if why and mode == "on":
+                log(f"{group[0].game} {group[0].agent}: one run per seed ({why})")
+            tasks += [[spec] for spec in group]
+            continue
+        count = -(-len(group) // size)  # batches of this group, their sizes as equal as they can be
+        bounds = [round(i * len(group) / count) for i in range(count + 1)]
+        tasks += [group[a:b] for a, b in zip(bounds, bounds[1:])]
+    return tasks
 
 
 # ----------------------------------------------------------------- the sweep's file, SWEEP_DIR/sweep.json

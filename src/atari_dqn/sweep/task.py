@@ -1,9 +1,10 @@
 """One run of a sweep, inside its Ray task: `run_one` trains (or resumes) the run and evaluates it,
-records each attempt in the run's attempts file and writes its done file; `_RunWatcher` reports the
+records each attempt in the run's attempts file and writes its done file; `run_batch` does the same
+for the runs of one seed batch, trained together in one process; `_RunWatcher` reports the
 run's progress to the driver's `SweepControl` actor and stops the run when the driver asks;
 `Transport` says how the run's files reach SWEEP_DIR.
 
-Ray pickles `run_one` by reference: a worker imports this module by its name, atari_dqn.sweep.task."""
+Ray pickles `run_one` and `run_batch` by reference: a worker imports this module by its name, atari_dqn.sweep.task."""
 
 from __future__ import annotations
 
@@ -71,7 +72,6 @@ class Transport:
 def run_one(spec: RunSpec, control: Any = None, transport: Transport | None = None) -> dict[str, Any]:
     """Train (or resume) and evaluate one run; returns its outcome. Never raises for the run's own
     errors: they come back as {"status": "failed", "reason": one line}."""
-    from atari_dqn.config import make_config
     from atari_dqn.sweep import runstore
 
     # Ray's workers block SIGINT; the training loop's stop-with-a-checkpoint needs it delivered
@@ -83,10 +83,7 @@ def run_one(spec: RunSpec, control: Any = None, transport: Transport | None = No
     watcher = _RunWatcher(control, spec.name, run_dir) if control is not None else None
     shipper = None
     try:
-        values = {**spec.overrides, "game": spec.game, "seed": spec.seed}
-        if spec.frames is not None:
-            values["total_frames"] = spec.frames
-        config = make_config(spec.agent, values)
+        config = spec.config()
         if shipped:
             run_dir.parent.mkdir(parents=True, exist_ok=True)
             runstore.pull(transport.store, spec.name, run_dir)  # a lost node's run goes on from the driver's copy
@@ -114,34 +111,47 @@ def run_one(spec: RunSpec, control: Any = None, transport: Transport | None = No
 
 def _train_and_evaluate(spec: RunSpec, config: Any, run_dir: Path, control: Any,
                         watcher: "_RunWatcher | None") -> dict[str, Any]:
-    from atari_dqn.files import write_text
     from atari_dqn.runs import checkpoint
-    from atari_dqn.runs.evaluate import EvalInterrupted, evaluate_run
-    from atari_dqn.runs.policy import load_policy
     from atari_dqn.runs.start import resume, train
 
-    redone = 0
     if checkpoint.complete_checkpoints(run_dir):  # an earlier attempt (or sweep) left one
         state, _, _ = checkpoint.load_run_checkpoint(run_dir)
-        resumed_from = state["counters"]["steps"] * config.action_repeat_frames
+        _record_attempt(spec, run_dir, state["counters"]["steps"] * config.action_repeat_frames, control)
+        result = resume(run_dir, device=spec.device, progress=False, tensorboard=False)
+    else:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        _record_attempt(spec, run_dir, None, control)
+        result = train(config, run_dir, device=spec.device, force=True, progress=False, tensorboard=False)
+    return _evaluate(spec, run_dir, result, watcher)
+
+
+def _record_attempt(spec: RunSpec, run_dir: Path, resumed_from: int | None, control: Any) -> None:
+    """One line in the run's attempts file: where this attempt starts (None: anew), and the frames
+    it trains again that an earlier, lost attempt had reached (its logs, or what it last reported)."""
+    redone = 0
+    if resumed_from is not None:
         reached = _last_logged_frames(run_dir)
         if control is not None:  # what a lost attempt last reported, past the logs its node took with it
             import ray
 
             reached = max(reached, ray.get(control.frames_reached.remote(spec.name)))
         redone = max(0, reached - resumed_from)
-        _append(run_dir / ATTEMPTS_FILE, {"pid": os.getpid(), "resumed_from_frames": resumed_from,
-                                          "frames_redone": redone})
-        result = resume(run_dir, device=spec.device, progress=False, tensorboard=False)
-    else:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        _append(run_dir / ATTEMPTS_FILE, {"pid": os.getpid(), "resumed_from_frames": 0, "frames_redone": 0})
-        result = train(config, run_dir, device=spec.device, force=True, progress=False, tensorboard=False)
+    _append(run_dir / ATTEMPTS_FILE, {"pid": os.getpid(), "resumed_from_frames": resumed_from or 0,
+                                      "frames_redone": redone})
+
+
+def _evaluate(spec: RunSpec, run_dir: Path, result: Any, watcher: "_RunWatcher | None") -> dict[str, Any]:
+    """The trained run's evaluation under its preset, written where `atari-dqn eval RUN` writes it,
+    then its done file; a run stopped early is reported as stopped."""
+    from atari_dqn.files import write_text
+    from atari_dqn.runs.evaluate import EvalInterrupted, evaluate_run
+    from atari_dqn.runs.policy import load_policy
+
     if result.stopped_early:
         return {"run": spec.name, "status": "stopped", "frames": result.frames}
     if watcher is not None:
         watcher.evaluating = True
-    try:  # the preset's evaluation, written where `atari-dqn eval RUN` writes it
+    try:
         evaluation, _ = evaluate_run(run_dir, load_policy(run_dir, spec.device))
     except EvalInterrupted:  # asked to stop while evaluating: the next sweep evaluates it again
         return {"run": spec.name, "status": "stopped", "frames": result.frames}
@@ -153,6 +163,61 @@ def _train_and_evaluate(spec: RunSpec, config: Any, run_dir: Path, control: Any,
                                     for line in (run_dir / ATTEMPTS_FILE).read_text().splitlines())}
     write_text(run_dir / DONE_FILE, json.dumps(outcome) + "\n")  # atomic: it says the run is complete
     return outcome
+
+
+# ----------------------------------------------------------------- a seed batch, inside one Ray task
+def run_batch(specs: list[RunSpec], control: Any = None, transport: Transport | None = None) -> list[dict[str, Any]]:
+    """Train (or resume) the runs of one seed batch (`plan.seed_batches`: one game, agent and settings,
+    seeds apart) together in this process, as `atari-dqn train --seeds` does, then evaluate each;
+    returns one outcome per run. The runs write into SWEEP_DIR themselves (the driver batches only
+    runs that do not travel through Ray). A retry after a lost worker resumes the batch from the
+    newest checkpoint its runs share, or, where not all of them saved one yet, starts it anew."""
+    from atari_dqn.learning.stacked import batch_config
+    from atari_dqn.runs import checkpoint
+    from atari_dqn.runs.seeds import load_batch_checkpoints
+    from atari_dqn.runs.start import resume_seeds, train_seeds
+
+    outcomes = {}
+    for spec in specs:  # finished by a lost attempt of this task: its outcome stands
+        with contextlib.suppress(OSError, ValueError):
+            outcomes[spec.name] = json.loads((Path(spec.run_dir) / DONE_FILE).read_text())
+    specs = [s for s in specs if s.name not in outcomes]
+    if len(specs) == 1:
+        return [*outcomes.values(), run_one(specs[0], control, transport)]
+    if not specs:
+        return list(outcomes.values())
+    blocked = signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+    run_dirs = [Path(s.run_dir) for s in specs]
+    watchers = [_RunWatcher(control, s.name, d, signals=i == 0) for i, (s, d) in enumerate(zip(specs, run_dirs))] \
+        if control is not None else [None] * len(specs)
+    try:
+        first = specs[0]
+        config = batch_config(first.config())
+        if all(checkpoint.complete_checkpoints(d) for d in run_dirs):
+            for spec, run_dir, (state, _, _) in zip(specs, run_dirs, load_batch_checkpoints(run_dirs)):
+                _record_attempt(spec, run_dir, state["counters"]["steps"] * config.action_repeat_frames, control)
+            results = resume_seeds(run_dirs, device=first.device, progress=False, tensorboard=False)
+        else:
+            for spec, run_dir in zip(specs, run_dirs):
+                run_dir.mkdir(parents=True, exist_ok=True)
+                _record_attempt(spec, run_dir, None, control)
+            results = train_seeds(config, [s.seed for s in specs], device=first.device, force=True, progress=False,
+                                  tensorboard=False, run_dirs=run_dirs)
+        for spec, run_dir, result, watcher in zip(specs, run_dirs, results, watchers):
+            outcomes[spec.name] = _evaluate(spec, run_dir, result, watcher)
+    except UserError as e:
+        for spec in specs:
+            outcomes.setdefault(spec.name, {"run": spec.name, "status": "failed", "reason": _one_line(str(e))})
+    except Exception as e:  # the batch's own bug or bad state: reported, the sweep goes on
+        for spec in specs:
+            outcomes.setdefault(spec.name, {"run": spec.name, "status": "failed",
+                                            "reason": _one_line(f"{type(e).__name__}: {e}")})
+    finally:
+        for watcher in watchers:
+            if watcher is not None:
+                watcher.close()
+        signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
+    return list(outcomes.values())
 
 
 def _one_line(text: str) -> str:
@@ -172,8 +237,9 @@ class _RunWatcher:
     and once the driver asks the runs to stop, sends this process the SIGINT that `atari-dqn train`
     answers by stopping at the end of the step with a checkpoint."""
 
-    def __init__(self, control: Any, run: str, run_dir: Path, period_s: float = 1.0) -> None:
+    def __init__(self, control: Any, run: str, run_dir: Path, period_s: float = 1.0, *, signals: bool = True) -> None:
         self._control, self._run, self._run_dir = control, run, run_dir
+        self._signals = signals  # a seed batch's runs share one process: one of their watchers stops it
         self.evaluating = False  # set once training is over: its frames per second are then 0
         self._period, self._done = period_s, threading.Event()
         self._thread = threading.Thread(target=self._watch, daemon=True)
@@ -191,7 +257,7 @@ class _RunWatcher:
                 stop = ray.get(self._control.heartbeat.remote(self._run, frames, rate))
             except Exception:  # the driver (and its actor) is gone: nothing to watch
                 return
-            if stop and not signalled:
+            if stop and self._signals and not signalled:
                 os.kill(os.getpid(), signal.SIGINT)
                 signalled = True
 
