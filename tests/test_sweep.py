@@ -13,6 +13,7 @@ import subprocess
 import sys
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -238,16 +239,15 @@ def test_seed_batches_group_the_runs_that_differ_in_their_seed_alone(tmp_path):
     assert names(sweep.seed_batches(specs, mode="off")) == [[name] for name in
                                                             names(sweep.seed_batches(specs, mode="on"))[0] +
                                                             names(sweep.seed_batches(specs, mode="on"))[1]]
-    # auto: 8 runs in 2 slots are 2 batches of 4; in 4 slots, 4 batches of 2; in 8, each run alone
-    assert names(sweep.seed_batches(specs, slots=2)) == names(sweep.seed_batches(specs, mode="on"))
-    assert names(sweep.seed_batches(specs, slots=4)) == [["double-0", "double-1"], ["double-2", "double-3"],
-                                                         ["c51-0", "c51-1"], ["c51-2", "c51-3"]]
-    assert all(len(task) == 1 for task in sweep.seed_batches(specs, slots=8))
-    assert [len(t) for t in sweep.seed_batches(specs[:3], slots=1)] == [3]  # seeds 0-2 of double
-    # the Nature CNN on the CPU: a batch is slower (bench --seeds), so auto trains its seeds alone
-    nature = small_specs(tmp_path, agents=("nature",), seeds=(0, 1, 2))
-    assert all(len(t) == 1 for t in sweep.seed_batches(nature, slots=1))
-    assert [len(t) for t in sweep.seed_batches(nature, mode="on")] == [3]
+    # auto on a GPU: 8 runs in 2 slots are 2 batches of 4; in 4 slots, 4 batches of 2; in 8, each run alone
+    gpu = [replace(spec, device="cuda") for spec in specs]
+    assert names(sweep.seed_batches(gpu, slots=2)) == names(sweep.seed_batches(specs, mode="on"))
+    assert names(sweep.seed_batches(gpu, slots=4)) == [["double-0", "double-1"], ["double-2", "double-3"],
+                                                       ["c51-0", "c51-1"], ["c51-2", "c51-3"]]
+    assert all(len(task) == 1 for task in sweep.seed_batches(gpu, slots=8))
+    assert [len(t) for t in sweep.seed_batches(gpu[:3], slots=1)] == [3]  # seeds 0-2 of double
+    # auto on the CPU: one-thread runs side by side were as fast as batches (bench --seeds), so each alone
+    assert all(len(task) == 1 for task in sweep.seed_batches(specs, slots=1))
     # runs of other settings are other groups; what cannot be a batch goes alone, saying why when asked for
     lines = []
     other = small_specs(tmp_path, agents=("double",), seeds=(0,), torso="data-efficient", learning_rate=0.01)

@@ -131,9 +131,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="where each run's networks run (default: cuda when --gpus-per-run > 0, else cpu)")
     p.add_argument("--batch-seeds", choices=("auto", "on", "off"), default="auto",
                    help="train the seeds of one game and agent together in one process, as train --seeds does: "
-                        "on (every such group one batch), off (one run per seed), auto (batches only where the "
-                        "runs outnumber the runs the sweep can run at once, and never the Nature CNN on the CPU, "
-                        "where a batch is slower; default auto)")
+                        "on (every such group one batch), off (one run per seed), auto (batches on a GPU only, "
+                        "where the runs outnumber the runs the sweep can run at once; on a CPU one-thread runs "
+                        "side by side were as fast; default auto)")
     p.add_argument("--files", choices=("auto", "shared", "ray"), default="auto",
                    help="how the runs' files reach SWEEP_DIR: shared (every node writes into it: one machine, NFS), "
                         "ray (each run trains in its node's temp directory and sends its checkpoints and the "

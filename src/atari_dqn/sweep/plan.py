@@ -152,14 +152,15 @@ def seed_batches(specs: list[RunSpec], *, mode: str = "auto", slots: int = 1,
     --seeds`) or, where it holds one run, alone.
 
     A group is the runs of one game, agent and settings that differ in their seed alone. `off`: one
-    run per task. `on`: each group one batch. `auto`: batches only where the runs outnumber the
-    `slots` the sweep runs at once (on this project's 2-core CPU two one-thread runs side by side
-    beat one batch of eight, but a batch of four beats four runs queued two at a time), each group
-    split into batches of at most ceil(runs / slots) seeds; and never the Nature CNN on the CPU,
-    whose convolutions lose more inside vmap than a batch saves (`bench --seeds`). A group that
-    cannot be a batch (`refuse`: PQN, bf16, overlap_env), or whose runs are not all at the same
-    start (some resumed from checkpoints, some new), runs one by one, with a line to `log` where
-    `on` asked for it."""
+    run per task. `on`: each group one batch. `auto`: batches on a GPU only, and only where the runs
+    outnumber the `slots` the sweep runs at once, each group split into batches of at most
+    ceil(runs / slots) seeds. On this project's 2-core CPU a batch does not pay in a sweep: two
+    one-thread `minatar-dqn` batches of 4 side by side made 579 frames/s, of 8 727, where two
+    one-thread single runs made 654 to 697 (`bench --seeds`, README); the Nature CNN loses 20% in a
+    batch. A GPU, where a small update is a few kernel launches, is where a batch is expected to pay
+    (not yet measured). A group that cannot be a batch (`refuse`: PQN, bf16, overlap_env), or whose
+    runs are not all at the same start (some resumed from checkpoints, some new), runs one by one,
+    with a line to `log` where `on` asked for it."""
     from atari_dqn.runs.seeds import refuse
 
     if mode not in BATCH_MODES:
@@ -183,7 +184,7 @@ def seed_batches(specs: list[RunSpec], *, mode: str = "auto", slots: int = 1,
                 refuse(config, torch.device(first.device), len(group))
             except UserError as e:
                 why = str(e)
-            if why is None and mode == "auto" and first.device == "cpu" and config.torso == "nature":
+            if why is None and mode == "auto" and first.device == "cpu":
                 why = ""
             if why is None and len({started(spec) for spec in group}) > 1:
                 why = "some of its runs go on from checkpoints and some start anew"
