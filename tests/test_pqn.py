@@ -289,13 +289,14 @@ def test_a_time_limit_bootstraps_from_the_episodes_final_state(tmp_path):
     trainer.metrics.close()
 
 
+@pytest.mark.slow
 def test_pqn_solves_catch(tmp_path):
     """The bar of test_dqn_solves_catch: 90% of the best return, greedy, over 20 episodes, with
     LayerNorm on. About 3,000 updates (8 epochs of each 128-step rollout, 12,288 agent steps; about
     2.5 minutes on one thread), with the learning rate annealed to 0 as CleanRL's PQN anneals it. At
     a constant rate the greedy policy still wavered at the end (4.5 and 3.9 of 5 for seeds 0 and 1,
     4.3 for seed 1 at twice the length); annealed, seeds 0-4 reached 5.0, 4.8, 4.9, 5.0 and 4.9.
-    purejaxql's 2 epochs left Catch unsolved at this length."""
+    purejaxql's 2 epochs (and 4: -2.0 and 0.2 for seeds 0 and 3) left Catch unsolved at this length."""
     config = small_catch(total_frames=4 * 12_288, pqn_epochs=8, pqn_minibatches=4, learning_rate=0.001,
                          epsilon_end=0.05, epsilon_decay_fraction=0.5, learning_rate_schedule="linear")
     trainer = RolloutTrainer(config, tmp_path, CPU, progress=False, tensorboard=False)

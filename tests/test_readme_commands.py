@@ -198,6 +198,7 @@ class Session:
 
 
 @pytest.mark.parametrize("page", PAGES)
+@pytest.mark.slow
 def test_every_command_the_page_shows_runs_as_shown(page, tmp_path, cli_env):
     commands = shown_commands(page)
     if page == "README.md":  # the page that must show them; a change that drops them should fail here

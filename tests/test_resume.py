@@ -180,6 +180,7 @@ def _frames_in_checkpoints(run):
     return [int(d.name) for d in complete_checkpoints(run)]
 
 
+@pytest.mark.slow
 def test_sigkill_at_random_moments_always_leaves_a_resumable_run(tmp_path):
     run = tmp_path / "run"
     rng = random.Random(1234)

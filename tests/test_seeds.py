@@ -166,6 +166,7 @@ def cli(*args, timeout=600):
                           env={**os.environ, "OMP_NUM_THREADS": "1"})
 
 
+@pytest.mark.slow
 def test_the_cli_trains_a_minatar_batch_and_every_command_reads_its_runs(tmp_path):
     pytest.importorskip("minatar", reason="the MinAtar extra (pip install atari-dqn[minatar])")
     out = tmp_path / "runs"

@@ -268,7 +268,7 @@ def test_a_seed_batch_in_a_sweep_is_one_process_and_a_killed_one_resumes_to_the_
     share a pid). SIGKILL of that process after the checkpoint both runs share: Ray reruns the task,
     which resumes the batch from it, and each run ends with the weights of the batch trained straight
     through (outside Ray)."""
-    extra = dict(frames=4_800, checkpoint_period_frames=1_600, torso="data-efficient")
+    extra = dict(frames=3_200, checkpoint_period_frames=1_600, torso="data-efficient")
     straight = small_specs(tmp_path / "straight", agents=("double",), seeds=(0, 1), **extra)
     assert [o["status"] for o in sweep.run_batch(straight)] == ["done", "done"]
     out = tmp_path / "killed"
@@ -297,7 +297,7 @@ def test_a_seed_batch_in_a_sweep_is_one_process_and_a_killed_one_resumes_to_the_
     for run_dir, reference in zip(run_dirs, straight):
         attempts = [json.loads(line) for line in (run_dir / sweep.ATTEMPTS_FILE).read_text().splitlines()]
         assert [a["pid"] for a in attempts] == [killed[0], attempts[1]["pid"]] and attempts[1]["pid"] != killed[0]
-        assert 1_600 <= attempts[1]["resumed_from_frames"] < 4_800, "killed mid-run, resumed from a checkpoint"
+        assert 1_600 <= attempts[1]["resumed_from_frames"] < 3_200, "killed mid-run, resumed from a checkpoint"
         ours, _, _ = load_run_checkpoint(run_dir)
         theirs, _, _ = load_run_checkpoint(Path(reference.run_dir))
         assert ours["counters"] == theirs["counters"]

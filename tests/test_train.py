@@ -45,6 +45,7 @@ def rows(path):
     pytest.param("bf16", marks=pytest.mark.skipif(
         not cpu_has_bf16(), reason="this CPU has no native bfloat16: emulated bf16 is too slow for the suite")),
 ])
+@pytest.mark.slow
 def test_dqn_solves_catch(tmp_path, cpu, precision):
     """DQN must reach at least 90% of the best possible return on the built-in pixel game, in fp32
     and in the bf16 that `precision=auto` picks on CPUs with native bfloat16."""
