@@ -172,7 +172,6 @@ def run_batch(specs: list[RunSpec], control: Any = None, transport: Transport | 
     returns one outcome per run. The runs write into SWEEP_DIR themselves (the driver batches only
     runs that do not travel through Ray). A retry after a lost worker resumes the batch from the
     newest checkpoint its runs share, or, where not all of them saved one yet, starts it anew."""
-    from atari_dqn.learning.stacked import batch_config
     from atari_dqn.runs import checkpoint
     from atari_dqn.runs.seeds import load_batch_checkpoints
     from atari_dqn.runs.start import resume_seeds, train_seeds
@@ -192,7 +191,7 @@ def run_batch(specs: list[RunSpec], control: Any = None, transport: Transport | 
         if control is not None else [None] * len(specs)
     try:
         first = specs[0]
-        config = batch_config(first.config())
+        config = first.config()  # train_seeds resolves its precision for the batch
         if all(checkpoint.complete_checkpoints(d) for d in run_dirs):
             for spec, run_dir, (state, _, _) in zip(specs, run_dirs, load_batch_checkpoints(run_dirs)):
                 _record_attempt(spec, run_dir, state["counters"]["steps"] * config.action_repeat_frames, control)
