@@ -120,6 +120,7 @@ UNITLESS_INTS = {
     "seed",  # an identifier, not a count
     "n_step",  # transitions per return (agent steps): the literature's name, whose unit it already says
     "num_envs",  # environments
+    "cpu_threads",  # threads
     "batch_size",  # transitions per minibatch
     "eval_episodes",  # episodes
     "periodic_eval_episodes",  # episodes

@@ -308,9 +308,17 @@ def cmd_agents(args: argparse.Namespace) -> int:
 def cmd_bench(args: argparse.Namespace) -> int:
     from atari_dqn.config import make_config
     from atari_dqn.envs.games import normalize_game
-    from atari_dqn.runs.bench import format_report, run_bench
+    from atari_dqn.runs.threads import cpu_threads
 
     game = normalize_game(args.game) if args.game is not None else make_config(args.preset).game
+    with cpu_threads(make_config(args.preset, {"game": game}), device(args.device)):  # as training would
+        return _bench(args, game)
+
+
+def _bench(args: argparse.Namespace, game: str) -> int:
+    from atari_dqn.config import make_config
+    from atari_dqn.runs.bench import format_report, run_bench
+
     if args.seeds is not None:
         from atari_dqn.runs.bench import run_seeds_bench
         from atari_dqn.runs.seeds import refuse

@@ -28,6 +28,7 @@ from atari_dqn.runs.metrics import MetricsWriter
 from atari_dqn.runs.progress import Progress
 from atari_dqn.runs.state import Counters, restore, resume_config
 from atari_dqn.runs.stopping import StopFlag, TrainResult
+from atari_dqn.runs.threads import cpu_threads
 
 
 class Rollout:
@@ -102,7 +103,8 @@ class RolloutTrainer(RunLoop):
         """Train until `total_frames` (or the first rollout boundary at or past `until_steps` agent
         steps, or a stop signal)."""
         try:
-            return self._run(until_steps)
+            with cpu_threads(self.config, self.device):
+                return self._run(until_steps)
         except OSError as e:  # a metrics file on a full disk (checkpoint and model errors say more themselves)
             raise checkpoint.write_failed(self.run_dir, e.filename or "a file of the run", e) from None
 

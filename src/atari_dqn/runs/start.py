@@ -18,6 +18,7 @@ from atari_dqn.runs.rollouts import RolloutTrainer
 from atari_dqn.runs.runlock import RunLock
 from atari_dqn.runs.state import state_config
 from atari_dqn.runs.stopping import TrainResult
+from atari_dqn.runs.threads import thread_count
 from atari_dqn.runs.train import Trainer
 
 Log = Callable[[str], None]
@@ -176,9 +177,13 @@ def start_line(config: Config, device: torch.device, run_dir: Path) -> str:
         gigabytes = memory_bytes(config.replay_capacity_steps, config.num_envs, config.frame_shape,
                                  replay=config.replay) / 1e9
         memory = f"replay memory {config.replay_capacity_steps:,} transitions ({gigabytes:.2f} GB)"
+    threads = ""
+    if device.type == "cpu":
+        count = thread_count(config, device)
+        threads = f" ({count} thread{'s' if count != 1 else ''})"
     return (f"training {display_name(config.game)} ({config.preset} agent, {config.protocol} protocol) for "
             f"{frames:,} frames{rounded} ({frames // config.action_repeat_frames:,} agent steps) "
-            f"on {device}, {config.num_envs} env{'s' if config.num_envs != 1 else ''}, {memory}; "
+            f"on {device}{threads}, {config.num_envs} env{'s' if config.num_envs != 1 else ''}, {memory}; "
             f"run directory {run_dir}")
 
 

@@ -1,0 +1,72 @@
+"""The threads torch trains with on the CPU (`cpu_threads`): one for MinAtar's small networks unless
+OMP_NUM_THREADS or the setting says otherwise, torch's own count for the Atari torsos, and the
+caller's count given back when training ends."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from atari_dqn.config import make_config
+from atari_dqn.runs.start import start_line, train
+from atari_dqn.runs.threads import cpu_threads, threads_for
+
+CPU, CUDA = torch.device("cpu"), torch.device("cuda")
+
+
+@pytest.fixture
+def two_threads(monkeypatch):
+    """A process that computes with two threads, as torch's default on this machine; restored after."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    yield
+    torch.set_num_threads(before)
+
+
+def test_minatar_torsos_train_on_one_thread_and_atari_torsos_on_torch_default(two_threads, monkeypatch):
+    minatar = make_config("minatar-dqn")
+    assert threads_for(minatar, CPU) == 1
+    assert threads_for(make_config("revisiting-rainbow"), CPU) == 1
+    assert threads_for(make_config("nature"), CPU) is None
+    assert threads_for(make_config("der"), CPU) is None
+    assert threads_for(minatar, CUDA) is None  # a GPU run leaves the CPU threads alone
+    assert threads_for(minatar.replace(cpu_threads=3), CPU) == 3
+    assert threads_for(make_config("nature", {"cpu_threads": 2}), CPU) == 2
+    monkeypatch.setenv("OMP_NUM_THREADS", "2")  # the user's choice wins over the automatic one...
+    assert threads_for(minatar, CPU) is None
+    assert threads_for(minatar.replace(cpu_threads=1), CPU) == 1  # ...and the setting over both
+
+
+def test_the_context_sets_the_count_and_gives_the_callers_back(two_threads):
+    with cpu_threads(make_config("minatar-dqn"), CPU):
+        assert torch.get_num_threads() == 1
+    assert torch.get_num_threads() == 2
+    with cpu_threads(make_config("nature"), CPU):
+        assert torch.get_num_threads() == 2
+    with pytest.raises(RuntimeError), cpu_threads(make_config("minatar-dqn"), CPU):
+        raise RuntimeError("a failed run")
+    assert torch.get_num_threads() == 2
+
+
+def test_a_minatar_run_trains_on_one_thread_and_says_so(two_threads, tmp_path, monkeypatch):
+    pytest.importorskip("minatar", reason="minatar is installed by `make test` (the test extra)")
+    from atari_dqn.runs.train import Trainer
+
+    config = make_config("minatar-dqn", dict(total_frames=400, replay_start_steps=100, batch_size=8,
+                                             eval_period_frames=0, heldout_states=16, replay_capacity_steps=1_000,
+                                             checkpoint_period_frames=10**9))
+    seen = []
+    learn = Trainer._learned
+
+    def spy(self, *args, **kwargs):
+        seen.append(torch.get_num_threads())
+        return learn(self, *args, **kwargs)
+
+    monkeypatch.setattr(Trainer, "_learned", spy)
+    lines = []
+    train(config, tmp_path / "run", device="cpu", progress=False, tensorboard=False, log=lines.append)
+    assert seen and set(seen) == {1}
+    assert "on cpu (1 thread), 1 env" in lines[0]
+    assert torch.get_num_threads() == 2
+    assert "on cpu (2 threads)" in start_line(make_config("nature"), CPU, tmp_path)
