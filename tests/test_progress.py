@@ -109,3 +109,36 @@ def test_the_first_line_after_the_warm_up_ended_between_two_lines_still_prices_l
     left = progress.seconds_left(frames, clock.now)
     assert left == pytest.approx((200_000_000 - frames) / (1 / (1 / 10_000 + 0.001)), rel=1e-6)
     assert _left(line).startswith("2d ")
+
+
+def test_the_learning_estimate_of_a_seed_batch_times_the_stacked_update_and_leaves_the_run_alone(monkeypatch):
+    """Before learning starts, a batch's time left prices S seeds' stacked update, not one agent's;
+    the estimate runs on throwaway agents, so the run's networks and random streams do not move."""
+    import numpy as np
+    import torch
+
+    from atari_dqn.config import make_config
+    from atari_dqn.learning import stacked
+    from atari_dqn.learning.agent import Agent
+    from atari_dqn.runs.progress import learning_seconds_per_frame
+
+    config = make_config("nature", {"game": "catch", "torso": "data-efficient", "batch_size": 4, "precision": "fp32",
+                                     "hidden_units": 64})
+    agent = Agent(3, config, torch.device("cpu"))
+    before = {k: v.clone() for k, v in agent.online.state_dict().items()}
+    rng_before = agent.rng.bit_generator.state
+    widths = []
+    learn = stacked.StackedAgents.learn
+
+    def spy(self, batches):
+        widths.append((len(self), len(batches)))
+        return learn(self, batches)
+
+    monkeypatch.setattr(stacked.StackedAgents, "learn", spy)
+    single = learning_seconds_per_frame(agent, config, 1, (84, 84), weights=None, updates=2)
+    assert single > 0 and widths == []  # one agent: no stacking
+    batch = learning_seconds_per_frame(agent, config, 1, (84, 84), weights=None, updates=2, seeds=3)
+    assert batch > 0 and widths and set(widths) == {(3, 3)}
+    assert all(torch.equal(v, agent.online.state_dict()[k]) for k, v in before.items())
+    assert agent.rng.bit_generator.state == rng_before
+    assert np.isfinite(batch)

@@ -162,34 +162,59 @@ def sigint_deferred() -> Iterator[None]:
 
 
 def learning_seconds_per_frame(agent: Any, config: Any, num_envs: int, frame_shape: tuple[int, ...], *,
-                               weights: np.ndarray | None, updates: int = 8) -> float:
+                               weights: np.ndarray | None, updates: int = 8, seeds: int = 1) -> float:
     """What learning adds to each frame once it starts (the updates due, and greedy actions), timed
     on throwaway copies of the networks with a synthetic minibatch: nothing of the run changes.
-    `weights`: the minibatch's importance weights (None for a uniform sampler)."""
+    `weights`: the minibatch's importance weights (None for a uniform sampler). With `seeds` > 1 it
+    is a seed batch's (`runs/seeds.py`): S fresh agents of `agent`'s config, stacked, update and act
+    together, and the cost is per frame of each seed (the frames the batch's progress line counts)."""
     from atari_dqn.learning.replay import Batch
 
     c, k = config, num_envs
-    agent = copy.deepcopy(agent)
     rng = np.random.default_rng(0)
     shape = (c.batch_size, c.history_frames, *frame_shape)
-    batch = Batch(states=rng.integers(0, 256, shape, dtype=np.uint8),
-                  actions=rng.integers(0, agent.num_actions, c.batch_size),
-                  returns=np.zeros(c.batch_size, np.float32), discounts=np.full(c.batch_size, c.gamma, np.float32),
-                  next_states=rng.integers(0, 256, shape, dtype=np.uint8),
-                  streams=np.zeros(c.batch_size, np.int64), slots=np.zeros(c.batch_size, np.int64),
-                  weights=weights)
+
+    def batch() -> Batch:
+        return Batch(states=rng.integers(0, 256, shape, dtype=np.uint8),
+                     actions=rng.integers(0, agent.num_actions, c.batch_size),
+                     returns=np.zeros(c.batch_size, np.float32), discounts=np.full(c.batch_size, c.gamma, np.float32),
+                     next_states=rng.integers(0, 256, shape, dtype=np.uint8),
+                     streams=np.zeros(c.batch_size, np.int64), slots=np.zeros(c.batch_size, np.int64),
+                     weights=weights)
+
     observations = rng.integers(0, 256, (k, *shape[1:]), dtype=np.uint8)
+    if seeds == 1:
+        agent, minibatch = copy.deepcopy(agent), batch()
+
+        def learn() -> Any:
+            return agent.learn(minibatch).loss
+
+        def act() -> Any:
+            return agent.act(observations, 0.0)
+    else:
+        from atari_dqn.learning.agent import Agent
+        from atari_dqn.learning.stacked import StackedAgents
+
+        stacked = StackedAgents([Agent(agent.num_actions, agent.config.replace(seed=agent.config.seed + s),
+                                       agent.device) for s in range(seeds)])
+        minibatches = [batch() for _ in range(seeds)]
+
+        def learn() -> Any:
+            return stacked.learn(minibatches).loss
+
+        def act() -> Any:
+            return stacked.act([observations] * seeds, 0.0)
     for _ in range(3):  # warm-up: the first passes of each shape build their kernels
-        agent.learn(batch)
-        agent.act(observations, 0.0)
+        learn()
+        act()
     start = time.perf_counter()
     for _ in range(updates):
-        loss = agent.learn(batch).loss
-    loss.item()
+        loss = learn()
+    loss.sum().item()
     update_s = (time.perf_counter() - start) / updates
     start = time.perf_counter()
     for _ in range(updates):
-        agent.act(observations, 0.0)
+        act()
     act_s = (time.perf_counter() - start) / updates
     frames_per_vector_step = k * c.action_repeat_frames
     return (act_s + update_s * k * c.period_updates / c.update_period_steps) / frames_per_vector_step

@@ -175,7 +175,7 @@ class SeedBatch:
         return float(np.mean(means)) if means else None
 
     def _progress(self) -> Progress:
-        return self.trainers[0]._progress()
+        return self.trainers[0]._progress(seeds=len(self.trainers))
 
     def _end(self, stop: StopFlag, progress: Progress | None, epsilon: float, total_steps: int) -> list[TrainResult]:
         lead, stopped = self.trainers[0], bool(stop)

@@ -129,13 +129,15 @@ class Trainer(RunLoop):
         """The run's length in agent steps (all envs together)."""
         return -(-self.config.total_frames // self.config.action_repeat_frames)
 
-    def _progress(self) -> Progress:
+    def _progress(self, seeds: int = 1) -> Progress:
+        """The progress line; before learning starts, its estimate counts what learning will add to
+        each frame (of each seed, for a batch of `seeds`)."""
         c, n, replay = self.config, self.counters, self.replay
         learn_start_frames = n.learn_start_steps * c.action_repeat_frames
         return Progress(c.total_frames, self.frames, learn_start_frames=learn_start_frames,
                         learn_seconds_per_frame=learning_seconds_per_frame(
                             self.agent, c, self.num_envs, replay.frames.shape[2:],
-                            weights=replay.sampler.weights(np.ones(c.batch_size), np.ones(c.batch_size, bool), 1.0))
+                            weights=replay.sampler.weights(np.ones(c.batch_size), np.ones(c.batch_size, bool), 1.0), seeds=seeds)
                         if self.frames < learn_start_frames else None)
 
     def _start_schedule(self) -> None:
