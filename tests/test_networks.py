@@ -271,7 +271,11 @@ def test_dueling_network_scales_the_gradient_into_the_torso_by_one_over_root_two
     torch.testing.assert_close(features.grad, unscaled.grad / math.sqrt(2.0))
 
 
-def test_noisy_layer_noise_shapes_factorization_and_mean_weights():
+@pytest.mark.parametrize("rows", [4, 32])  # acting's few rows (two products) and a minibatch (the built weight)
+def test_noisy_layer_noise_shapes_factorization_and_mean_weights(rows):
+    from atari_dqn.learning.noisy import BUILD_MIN_ROWS
+
+    assert (rows >= BUILD_MIN_ROWS) == (rows == 32)
     layer = NoisyLinear(5, 3, sigma0=0.5)
     assert layer.weight_sigma.shape == (3, 5) and layer.bias_sigma.shape == (3,)
     assert torch.allclose(layer.weight_sigma, torch.full((3, 5), 0.5 / math.sqrt(5)))
@@ -283,11 +287,11 @@ def test_noisy_layer_noise_shapes_factorization_and_mean_weights():
     # f(x) = sgn(x) sqrt|x| of standard normals, drawn in that order from the generator.
     raw = torch.randn(5, generator=torch.Generator().manual_seed(1))
     torch.testing.assert_close(layer.noise_in, raw.sign() * raw.abs().sqrt())
-    x = torch.randn(4, 5)
+    x = torch.randn(rows, 5)
     eps_w = torch.outer(layer.noise_out, layer.noise_in)
     expected = x @ (layer.weight_mu + layer.weight_sigma * eps_w).T + layer.bias_mu + layer.bias_sigma * layer.noise_out
     torch.testing.assert_close(layer(x), expected)
-    # ... and the same gradients as that explicit weight (the layer never builds it)
+    # ... and the same gradients as that explicit weight
     explicit = [p.detach().clone().requires_grad_() for p in (layer.weight_mu, layer.weight_sigma,
                                                               layer.bias_mu, layer.bias_sigma)]
     weight = explicit[0] + explicit[1] * eps_w

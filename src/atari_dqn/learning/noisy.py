@@ -9,6 +9,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+# Rows of input from which the forward pass builds the noisy weight instead of making two products.
+BUILD_MIN_ROWS = 8
+
 
 class NoisyLinear(nn.Module):
     """y = (mu_w + sigma_w * eps_w) x + mu_b + sigma_b * eps_b, with factorized Gaussian noise
@@ -46,7 +49,13 @@ class NoisyLinear(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not self.noise:
             return F.linear(x, self.weight_mu, self.bias_mu)
-        # x (mu_w + sigma_w * e_out e_in^T)^T = x mu_w^T + ((x * e_in) sigma_w^T) * e_out: the same
-        # product without building the p x q noisy weight (three passes over it) at every forward.
+        bias = self.bias_mu + self.bias_sigma * self.noise_out
+        if x.numel() >= BUILD_MIN_ROWS * self.in_features:
+            # a minibatch: build the noisy weight once (a few passes over p x q numbers) and make one
+            # product, and its backward two, where the factorized form below makes two and four
+            weight = torch.addcmul(self.weight_mu, self.weight_sigma, torch.outer(self.noise_out, self.noise_in))
+            return F.linear(x, weight, bias)
+        # a few rows (acting): x (mu_w + sigma_w * e_out e_in^T)^T = x mu_w^T + ((x * e_in) sigma_w^T) * e_out,
+        # two matrix-vector products that read mu_w and sigma_w once each and build nothing
         noisy = F.linear(x * self.noise_in, self.weight_sigma) * self.noise_out
-        return F.linear(x, self.weight_mu, self.bias_mu + self.bias_sigma * self.noise_out) + noisy
+        return F.linear(x, self.weight_mu, bias) + noisy
