@@ -308,10 +308,10 @@ def cmd_agents(args: argparse.Namespace) -> int:
 def cmd_bench(args: argparse.Namespace) -> int:
     from atari_dqn.config import make_config
     from atari_dqn.envs.games import normalize_game
-    from atari_dqn.runs.threads import cpu_threads
+    from atari_dqn.runs.cpu import cpu_setup
 
     game = normalize_game(args.game) if args.game is not None else make_config(args.preset).game
-    with cpu_threads(make_config(args.preset, {"game": game}), device(args.device)):  # as training would
+    with cpu_setup(make_config(args.preset, {"game": game}), device(args.device)):  # as training would
         return _bench(args, game)
 
 

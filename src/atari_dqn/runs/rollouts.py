@@ -23,12 +23,12 @@ from atari_dqn.config import Config, save_config
 from atari_dqn.envs.ale import PROTOCOLS, VectorEnv, make_env
 from atari_dqn.learning.pqn import PQNLearner, learning_rate_at, q_lambda_targets
 from atari_dqn.runs import checkpoint, rundir
+from atari_dqn.runs.cpu import cpu_setup
 from atari_dqn.runs.loop import RunLoop
 from atari_dqn.runs.metrics import MetricsWriter
 from atari_dqn.runs.progress import Progress
 from atari_dqn.runs.state import Counters, restore, resume_config
 from atari_dqn.runs.stopping import StopFlag, TrainResult
-from atari_dqn.runs.threads import cpu_threads
 
 
 class Rollout:
@@ -103,7 +103,7 @@ class RolloutTrainer(RunLoop):
         """Train until `total_frames` (or the first rollout boundary at or past `until_steps` agent
         steps, or a stop signal)."""
         try:
-            with cpu_threads(self.config, self.device):
+            with cpu_setup(self.config, self.device):
                 return self._run(until_steps)
         except OSError as e:  # a metrics file on a full disk (checkpoint and model errors say more themselves)
             raise checkpoint.write_failed(self.run_dir, e.filename or "a file of the run", e) from None

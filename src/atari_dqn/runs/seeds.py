@@ -29,10 +29,10 @@ from atari_dqn.errors import UserError
 from atari_dqn.learning.replay import check_memory
 from atari_dqn.learning.stacked import StackedAgents, batch_refusal
 from atari_dqn.runs import checkpoint
+from atari_dqn.runs.cpu import cpu_setup
 from atari_dqn.runs.progress import Progress
 from atari_dqn.runs.state import resume_config, state_config
 from atari_dqn.runs.stopping import StopFlag, TrainResult
-from atari_dqn.runs.threads import cpu_threads
 from atari_dqn.runs.train import Trainer
 
 
@@ -125,7 +125,7 @@ class SeedBatch:
     def run(self, until_steps: int | None = None) -> list[TrainResult]:
         """Train every seed until `total_frames` (or `until_steps` agent steps, or a stop signal)."""
         try:
-            with cpu_threads(self.trainers[0].config, self.trainers[0].device):
+            with cpu_setup(self.trainers[0].config, self.trainers[0].device):
                 return self._run(until_steps)
         except OSError as e:
             raise checkpoint.write_failed(self.trainers[0].run_dir, e.filename or "a file of the run", e) from None

@@ -14,11 +14,11 @@ from atari_dqn.config import Config
 from atari_dqn.errors import UserError
 from atari_dqn.runs import rundir
 from atari_dqn.runs.checkpoint import STATE_FILE, complete_checkpoints, is_model_file, load_checkpoint, load_run_checkpoint
+from atari_dqn.runs.cpu import thread_count
 from atari_dqn.runs.rollouts import RolloutTrainer
 from atari_dqn.runs.runlock import RunLock
 from atari_dqn.runs.state import state_config
 from atari_dqn.runs.stopping import TrainResult
-from atari_dqn.runs.threads import thread_count
 from atari_dqn.runs.train import Trainer
 
 Log = Callable[[str], None]

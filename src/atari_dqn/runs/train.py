@@ -23,12 +23,12 @@ from atari_dqn.learning.agent import Agent, Learned
 from atari_dqn.learning.replay import Batch, check_memory, make_replay
 from atari_dqn.learning.schedules import priority_beta
 from atari_dqn.runs import checkpoint, rundir
+from atari_dqn.runs.cpu import cpu_setup
 from atari_dqn.runs.loop import RunLoop
 from atari_dqn.runs.metrics import MetricsWriter
 from atari_dqn.runs.progress import Progress, learning_seconds_per_frame
 from atari_dqn.runs.state import Counters, restore, resume_config
 from atari_dqn.runs.stopping import StopFlag, TrainResult
-from atari_dqn.runs.threads import cpu_threads
 
 
 class Trainer(RunLoop):
@@ -96,7 +96,7 @@ class Trainer(RunLoop):
     def run(self, until_steps: int | None = None) -> TrainResult:
         """Train until `total_frames` (or `until_steps` agent steps, or a stop signal)."""
         try:
-            with cpu_threads(self.config, self.device):
+            with cpu_setup(self.config, self.device):
                 return self._run(until_steps)
         except OSError as e:  # a metrics file on a full disk (checkpoint and model errors say more themselves)
             raise checkpoint.write_failed(self.run_dir, e.filename or "a file of the run", e) from None

@@ -9,7 +9,7 @@ import torch
 
 from atari_dqn.config import make_config
 from atari_dqn.runs.start import start_line, train
-from atari_dqn.runs.threads import cpu_threads, threads_for
+from atari_dqn.runs.cpu import cpu_setup, threads_for
 
 CPU, CUDA = torch.device("cpu"), torch.device("cuda")
 
@@ -39,12 +39,12 @@ def test_minatar_torsos_train_on_one_thread_and_atari_torsos_on_torch_default(tw
 
 
 def test_the_context_sets_the_count_and_gives_the_callers_back(two_threads):
-    with cpu_threads(make_config("minatar-dqn"), CPU):
+    with cpu_setup(make_config("minatar-dqn"), CPU):
         assert torch.get_num_threads() == 1
     assert torch.get_num_threads() == 2
-    with cpu_threads(make_config("nature"), CPU):
+    with cpu_setup(make_config("nature"), CPU):
         assert torch.get_num_threads() == 2
-    with pytest.raises(RuntimeError), cpu_threads(make_config("minatar-dqn"), CPU):
+    with pytest.raises(RuntimeError), cpu_setup(make_config("minatar-dqn"), CPU):
         raise RuntimeError("a failed run")
     assert torch.get_num_threads() == 2
 
@@ -70,3 +70,57 @@ def test_a_minatar_run_trains_on_one_thread_and_says_so(two_threads, tmp_path, m
     assert "on cpu (1 thread), 1 env" in lines[0]
     assert torch.get_num_threads() == 2
     assert "on cpu (2 threads)" in start_line(make_config("nature"), CPU, tmp_path)
+
+
+FAULTS = """
+import resource, sys, numpy as np, torch
+torch.set_num_threads(1)
+from atari_dqn.config import make_config
+from atari_dqn.learning.agent import Agent
+from atari_dqn.runs.bench import _random_replay
+from atari_dqn.runs.cpu import keep_freed_memory
+if sys.argv[1] == "keep":
+    assert keep_freed_memory()
+config = make_config("revisiting-rainbow", {"game": "minatar/breakout"})
+agent = Agent(6, config, torch.device("cpu"))
+batch = _random_replay(config, 1_000, 1_000, np.random.default_rng(0)).sample(32)
+for _ in range(20):
+    agent.learn(batch)
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(10):
+    agent.learn(batch)
+print((resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / 10)
+"""
+
+
+def test_kept_memory_spares_an_update_its_page_faults(tmp_path):
+    """Rainbow's update on MinAtar frees and makes blocks of megabytes; glibc left alone maps them
+    afresh (about 1,700 page faults an update), `keep_freed_memory` reuses them (about 10)."""
+    import subprocess
+    import sys
+
+    from atari_dqn.runs.cpu import keep_freed_memory
+
+    pytest.importorskip("minatar", reason="minatar is installed by `make test` (the test extra)")
+    if not keep_freed_memory():
+        pytest.skip("the C library here has no glibc mallopt: keep_freed_memory changes nothing")
+    script = tmp_path / "faults.py"
+    script.write_text(FAULTS)
+    env = {"OMP_NUM_THREADS": "1", "PATH": "/usr/bin:/bin"}
+    faults = {mode: float(subprocess.run([sys.executable, str(script), mode], capture_output=True, text=True,
+                                         check=True, env=env).stdout) for mode in ("plain", "keep")}
+    assert faults["plain"] > 200, faults  # the problem is there to solve...
+    assert faults["keep"] < faults["plain"] / 10, faults  # ...and solved
+
+
+def test_training_on_the_cpu_keeps_freed_memory(two_threads, monkeypatch):
+    from atari_dqn.runs import cpu
+
+    calls = []
+    monkeypatch.setattr(cpu, "keep_freed_memory", lambda: calls.append(1) or True)
+    with cpu_setup(make_config("nature"), CUDA):
+        pass
+    assert calls == []  # a GPU run leaves the host allocator alone
+    with cpu_setup(make_config("nature"), CPU):
+        pass
+    assert calls == [1]
