@@ -306,6 +306,13 @@ def test_plot_and_report_set_minatar_runs_against_the_published_returns(tmp_path
     mean, error = np.mean(returns), np.std(returns, ddof=1) / np.sqrt(2)
     assert "MinAtar: run against paper" in page and "≈10" in page and "Training return against the paper" in page
     assert f"{mean:.2f} ± {error:.2f}" in page  # the seeds' mean and standard error, per game and agent
+    # a finished run set shorter than the paper's is not called unfinished
+    assert page.count("(the run ended at 700 frames, short of the paper&#x27;s 5,000,000)") == 2, page
+    assert "has not reached" not in page
+    Trainer(small("minatar-dqn", total_frames=1_000, replay_start_steps=200), tmp_path / "cut", cpu,
+            progress=False, tensorboard=False).run(until_steps=700)
+    cut = write_report([load_run(tmp_path / "cut")], tmp_path / "cut-report", warn=lambda message: None).read_text()
+    assert "(the run has not reached its 1,000 frames yet; the paper&#x27;s run is 5,000,000)" in cut
     assert "human-normalized" not in page.split("MinAtar: run against paper")[1].split("</table>")[0]
     curves = json.loads((tmp_path / "report" / "curves" / "MinAtar-Breakout-curves.json").read_text())
     assert curves["references"] == {"Young & Tian 2019 DQN at 5M frames": 10.0,

@@ -226,7 +226,7 @@ def _run_section(summary: RunSummary, out: Path, slug: str, figures: list[Path] 
         _table([[k, v, p] for k, v, p in changed], ["setting", "this run", f"{c.preset} preset"]) if changed
         else "<p>None: every setting is the preset's.</p>"))
     if is_minatar(c.game):
-        parts.append("<h3>Training return against the paper</h3>" + _minatar_return(run))
+        parts.append("<h3>Training return against the paper</h3>" + _minatar_return(run, summary.frames))
     parts.append("<h3>Final evaluation</h3>" + _evaluation(summary))
     if figures is not None:
         parts.append("<h3>Training curves</h3>" + "".join(
@@ -243,15 +243,24 @@ def published_frames(run: RunData) -> int:
     return PRESETS.get(run.config.preset, {}).get("total_frames", run.config.total_frames)
 
 
-def _minatar_return(run: RunData) -> str:
-    frames = published_frames(run)
+def _minatar_return(run: RunData, run_frames: int) -> str:
+    """The run's training return at its paper's frame count (or where it stands) against the paper's.
+    `run_frames`: the frames the run has trained."""
+    frames, length = published_frames(run), run.config.total_frames
     at = training_return(run.episodes["frames"], run.episodes["score"], frames)
     dqn, random = minatar_reference(run.config.game, "dqn"), minatar_reference(run.config.game, "random")
     trained = int(np.nanmax(run.episodes["frames"])) if len(run.episodes["frames"]) else 0
+    if trained >= frames:
+        short = ""
+    elif length >= frames:
+        short = f" (the run has not reached {frames:,} frames yet)"
+    elif run_frames >= length:  # a run set shorter than the paper's, and finished
+        short = f" (the run ended at {length:,} frames, short of the paper's {frames:,})"
+    else:
+        short = f" (the run has not reached its {length:,} frames yet; the paper's run is {frames:,})"
     rows = [["this run", "" if at is None else f"{at[0]:.2f}",
              "no training episode has ended yet" if at is None else
-             f"mean of the last {at[1]} training episodes by {min(frames, trained):,} frames"
-             + ("" if trained >= frames else f" (the run has not reached {frames:,} frames yet)")]]
+             f"mean of the last {at[1]} training episodes by {min(frames, trained):,} frames" + short]]
     if dqn is not None:
         rows.append([dqn.label, f"≈{dqn.value:g}", f"{dqn.statistic}; {dqn.seeds} seeds; {dqn.approximate}"])
     if random is not None:
