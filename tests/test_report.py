@@ -4,6 +4,7 @@ import html
 import json
 import shutil
 import subprocess
+import time
 
 import numpy as np
 import pytest
@@ -13,7 +14,8 @@ from test_resume import small_config
 
 from atari_dqn.cli import main
 from atari_dqn.runs.train import Trainer
-from atari_dqn.views.statistics import iqm, median_of_game_means, stratified_bootstrap_ci
+from atari_dqn.runs.rundata import load_run
+from atari_dqn.views.statistics import duration, iqm, median_of_game_means, stratified_bootstrap_ci, training_seconds
 
 
 @pytest.fixture(scope="module")
@@ -22,7 +24,10 @@ def reported(tmp_path_factory):
     root = tmp_path_factory.mktemp("report")
     run = root / "run"
     config = small_config(total_frames=4 * 800, batch_size=16)
-    Trainer(config, run, torch.device("cpu"), progress=False, tensorboard=False).run()
+    trainer = Trainer(config, run, torch.device("cpu"), progress=False, tensorboard=False)
+    started = time.monotonic()
+    trainer.run()
+    (root / "run-seconds").write_text(str(time.monotonic() - started))
     assert main(["eval", str(run), "--episodes", "3", "--device", "cpu"]) == 0
     assert main(["inspect", str(run), "--device", "cpu"]) == 0
     assert main(["report", str(run)]) == 0
@@ -41,6 +46,22 @@ def test_the_page_says_what_was_trained_and_how_it_scored(reported):
     assert "Inspected: 1 episode(s)" in text and "(3,200 frames)" in text
     assert 'src="curves/Catch-score.png"' in text and (page.parent / "curves" / "Catch-score.png").is_file()
     assert "http://" not in text and "https://" not in text  # nothing to fetch
+
+
+def test_the_page_says_how_long_the_run_trained(reported):
+    run, page = reported
+    seconds = training_seconds(**{k: v for k, v in load_run(run).train.items() if k in ("frames", "frames_per_s")})
+    elapsed = float((run.parent / "run-seconds").read_text())
+    # the logged windows cover the loop from its first step to its last row: most of run(), never more
+    assert 0.5 * elapsed <= seconds <= elapsed
+    assert f"<td>training time</td><td>about {duration(seconds)} of wall time" in page.read_text()
+
+
+def test_training_seconds_sums_each_row_s_frames_over_its_rate():
+    frames, rates = np.array([10.0, 20, 30, 40]), np.array([10.0, 5, np.nan, 10])
+    assert training_seconds(frames, rates) == pytest.approx(1 + 2 + 1)  # a row without a rate is left out
+    assert training_seconds(np.array([]), np.array([])) is None
+    assert duration(600) == "10 min" and duration(5 * 3600) == "5.0 h"
 
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")

@@ -35,8 +35,8 @@ from atari_dqn.files import write_text
 from atari_dqn.runs import rundir
 from atari_dqn.runs.rundata import RunData
 from atari_dqn.views.plots import plot_runs
-from atari_dqn.views.statistics import (BOOTSTRAP_REPS, iqm, median_of_game_means, stratified_bootstrap_ci,
-                                        training_return)
+from atari_dqn.views.statistics import (BOOTSTRAP_REPS, duration, iqm, median_of_game_means,
+                                        stratified_bootstrap_ci, training_return, training_seconds)
 
 INSPECT_FILES = ("extremes.png", "value-trace.png", "tsne.png", "saliency.png", "episode.mp4")
 
@@ -220,6 +220,10 @@ def _run_section(summary: RunSummary, out: Path, slug: str, figures: list[Path] 
                ["protocol", c.protocol], ["trained", f"{summary.frames:,} frames of {c.total_frames:,} "
                                                      f"({summary.frames // c.action_repeat_frames:,} agent steps)"],
                ["seed", str(c.seed)], ["run directory", str(run.path)]]
+    seconds = training_seconds(run.train["frames"], run.train["frames_per_s"])
+    if seconds is not None:
+        trained.insert(4, ["training time", f"about {duration(seconds)} of wall time (the rates train.csv "
+                                            f"logs, summed over the run's sessions)"])
     parts.append(_table(trained, ["what", "value"]))
     changed = differing_settings(run)
     parts.append("<h3>Settings changed from the preset</h3>" + (

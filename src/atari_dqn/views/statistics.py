@@ -44,6 +44,25 @@ def training_return(frames: np.ndarray, scores: np.ndarray, at_frames: int | Non
     return (float(last.mean()), len(last)) if len(last) else None
 
 
+def training_seconds(frames: np.ndarray, frames_per_s: np.ndarray) -> float | None:
+    """About how long a run's training loop ran, in seconds of wall time, from its train.csv: each
+    row's frames since the row before (the first, since 0) over the rate it logged, summed. A rate
+    covers everything between two rows (acting, updates, evaluations, checkpoints, a paused process);
+    the start-up of each session is not counted, and the window after a resume is counted from the
+    row before the checkpoint (at most one logging period too much a resume). None without rows."""
+    frames, rates = np.asarray(frames, dtype=float), np.asarray(frames_per_s, dtype=float)
+    if len(frames) == 0:
+        return None
+    spans = np.diff(frames, prepend=0.0)
+    counted = np.isfinite(spans) & np.isfinite(rates) & (spans > 0) & (rates > 0)
+    return float(np.sum(spans[counted] / rates[counted]))
+
+
+def duration(seconds: float) -> str:
+    """`seconds` as a reader takes it in: "12 min", "3.4 h"."""
+    return f"{seconds / 60:.0f} min" if seconds < 5400 else f"{seconds / 3600:.1f} h"
+
+
 @dataclass
 class Band:
     """Several seeds' curves on one grid of frames: their mean and a 95% confidence interval."""
