@@ -2,7 +2,7 @@
 
 The page opens with no network connection: its pictures and the video lie beside it, in the same
 directory, and it loads nothing else. For each run it shows what was trained (game, preset,
-protocol, frames, seed and every setting that differs from the preset), the training curves
+protocol, frames, seed, training time and every setting that differs from the preset), the training curves
 (`plot`), the final evaluation against random, human and Nature DQN with the human-normalized
 score, the inspect views and video when the run has them (`inspect`), and the settings in which
 the run departs from the paper. With runs of several games it adds a table of human-normalized
