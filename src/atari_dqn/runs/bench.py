@@ -58,6 +58,24 @@ def _rate(fn: Callable[[], int], seconds: float, warmup: int = 3,
             return done / elapsed
 
 
+def _env_steps_per_s(config: Config, k: int, seconds: float,
+                     rng: np.random.Generator) -> tuple[float, int, np.ndarray]:
+    """The K envs alone, stepped with random actions: agent steps per second (all envs together), the
+    game's action count, and the first observations."""
+    env = make_env(config, k)
+    obs, _ = env.reset(seed=0)
+    num_actions = env.num_actions
+
+    def env_step() -> int:
+        env.step(rng.integers(0, num_actions, size=k))
+        return k
+
+    try:
+        return _rate(env_step, seconds), num_actions, obs
+    finally:
+        env.close()
+
+
 def _random_replay(config: Config, capacity: int, fill_steps: int, rng: np.random.Generator) -> ReplayMemory:
     from atari_dqn.learning.replay import make_replay
 
@@ -171,16 +189,7 @@ def run_bench(game: str, *, device: torch.device, num_envs: int | None = None, s
 
     # The vector env alone, random actions.
     say(f"  measuring the env alone: {envs} stepped with random actions")
-    env = make_env(config, k)
-    env.reset(seed=0)
-    num_actions = env.num_actions
-
-    def env_step() -> int:
-        env.step(rng.integers(0, num_actions, size=k))
-        return k
-
-    report["env_steps_per_s"] = _rate(env_step, seconds)
-    env.close()
+    report["env_steps_per_s"], num_actions, _ = _env_steps_per_s(config, k, seconds, rng)
 
     # Replay memory: bytes per transition at full Nature size (allocated, not touched), sampling.
     from atari_dqn.learning.replay import make_replay
@@ -275,16 +284,7 @@ def run_pqn_bench(config: Config, *, device: torch.device, seconds: float,
     log(f"bench: the {config.preset} agent on {config.game}, {k} envs x {steps}-step rollouts, {device}; "
         f"about {seconds:g} s a measurement")
     log(f"  measuring the env alone: {k} envs stepped with random actions")
-    env = make_env(config, k)
-    obs, _ = env.reset(seed=0)
-    num_actions = env.num_actions
-
-    def env_step() -> int:
-        env.step(rng.integers(0, num_actions, size=k))
-        return k
-
-    report["env_steps_per_s"] = _rate(env_step, seconds)
-    env.close()
+    report["env_steps_per_s"], num_actions, obs = _env_steps_per_s(config, k, seconds, rng)
     learner = PQNLearner(num_actions, config, device)
     report["precision"] = "bf16" if learner.online.bf16 else "fp32"
     log(f"  measuring the acting pass: one forward pass for {k} states, epsilon-greedy, with max Q kept")

@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from atari_dqn.config import Config
+from atari_dqn.config import Config, save_config
 from atari_dqn.envs.ale import VectorEnv, episode_seeds
 from atari_dqn.errors import UserError
 from atari_dqn.learning.schedules import training_epsilon
@@ -20,7 +20,7 @@ from atari_dqn.runs import checkpoint, rundir
 from atari_dqn.runs.evaluate import periodic_evaluation
 from atari_dqn.runs.metrics import MetricsWriter
 from atari_dqn.runs.progress import Progress
-from atari_dqn.runs.state import Counters, action_log_width, capture
+from atari_dqn.runs.state import Counters, action_log_width, capture, restore
 from atari_dqn.runs.stopping import StopFlag, TrainResult
 
 
@@ -45,6 +45,20 @@ class RunLoop:
         self.loss_sum = torch.zeros((), device=self.device)  # since the last train.csv row
         self.q_sum = torch.zeros((), device=self.device)
         self.logged_updates = 0
+
+    def _open(self, resume_state: dict[str, Any] | None, replay_file: Path | None, state_file: Path | None,
+              tensorboard: bool) -> None:
+        """Start the first episodes, or put the run where `resume_state` says it stood (first, so that a
+        checkpoint that cannot be resumed leaves the run's files untouched); then write config.json and
+        open the metrics files."""
+        if resume_state is None:
+            self._start_episodes()
+        else:
+            restore(self, resume_state, replay_file, state_file)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        save_config(self.config, self.run_dir / rundir.CONFIG_FILE, num_actions=self.env.num_actions)
+        self.metrics = MetricsWriter(self.run_dir, tensorboard=tensorboard,
+                                     resume_from=None if resume_state is None else resume_state["metrics"])
 
     @property
     def frames(self) -> int:

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from atari_dqn.config import Config, save_config
+from atari_dqn.config import Config
 from atari_dqn.envs.ale import PROTOCOLS, VectorEnv, make_env
 from atari_dqn.learning.agent import Agent, Learned
 from atari_dqn.learning.replay import Batch, check_memory, make_replay
@@ -25,9 +25,8 @@ from atari_dqn.learning.schedules import priority_beta
 from atari_dqn.runs import checkpoint, rundir
 from atari_dqn.runs.cpu import cpu_setup
 from atari_dqn.runs.loop import RunLoop
-from atari_dqn.runs.metrics import MetricsWriter
 from atari_dqn.runs.progress import Progress, learning_seconds_per_frame
-from atari_dqn.runs.state import Counters, restore, resume_config
+from atari_dqn.runs.state import Counters, resume_config
 from atari_dqn.runs.stopping import StopFlag, TrainResult
 
 
@@ -67,14 +66,7 @@ class Trainer(RunLoop):
         self._init_accumulators()
         self.show_progress = progress
         self.replay_warning_given = False
-        if resume_state is None:
-            self._start_episodes()
-        else:  # first, so that a checkpoint that cannot be resumed leaves the run's files untouched
-            restore(self, resume_state, replay_file, state_file)
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        save_config(config, self.run_dir / rundir.CONFIG_FILE, num_actions=self.env.num_actions)
-        self.metrics = MetricsWriter(self.run_dir, tensorboard=tensorboard,
-                                     resume_from=None if resume_state is None else resume_state["metrics"])
+        self._open(resume_state, replay_file, state_file, tensorboard)
 
     @classmethod
     def resume(cls, run_dir: Path, device: torch.device, *, total_frames: int | None = None,
