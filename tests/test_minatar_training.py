@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import csv
 import json
+import shutil
 import subprocess
 import sys
 
@@ -314,6 +315,12 @@ def test_plot_and_report_set_minatar_runs_against_the_published_returns(tmp_path
     cut = write_report([load_run(tmp_path / "cut")], tmp_path / "cut-report", warn=lambda message: None).read_text()
     assert "(the run has not reached its 1,000 frames yet; the paper&#x27;s run is 5,000,000)" in cut
     assert "human-normalized" not in page.split("MinAtar: run against paper")[1].split("</table>")[0]
+    # a run that trained the paper's 5M frames is read there, though its last episode ended before them
+    shutil.copytree(tmp_path / "s0", tmp_path / "full")
+    summary = json.loads((tmp_path / "full" / "summary.json").read_text())
+    (tmp_path / "full" / "summary.json").write_text(json.dumps({**summary, "frames": 5_000_000}))
+    full = write_report([load_run(tmp_path / "full")], tmp_path / "full-report", warn=lambda m: None).read_text()
+    assert "training episodes by 5,000,000 frames</td>" in full and "has not reached" not in full
     curves = json.loads((tmp_path / "report" / "curves" / "MinAtar-Breakout-curves.json").read_text())
     assert curves["references"] == {"Young & Tian 2019 DQN at 5M frames": 10.0,
                                     "Young & Tian 2019 DQN without replay at 5M frames": 4.2,

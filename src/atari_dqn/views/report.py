@@ -99,17 +99,24 @@ def read_evaluation(path: Path) -> tuple[dict[str, Any] | None, str | None]:
     return (None, problem) if problem else (data, None)
 
 
+def trained_frames(run: RunData) -> int:
+    """How many frames the run has trained: its summary.json's count (written at its end), else its
+    last train.csv row or last ended episode, whichever is further."""
+    frames = max([int(np.nanmax(column)) for column in (run.train["frames"], run.episodes["frames"])
+                  if len(column)], default=0)
+    try:
+        frames = max(frames, int(json.loads((run.path / rundir.SUMMARY_FILE).read_text())["frames"]))
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    return frames
+
+
 def summarize(run: RunData, warn=print) -> RunSummary:
     """How far the run trained, and its final evaluation: the eval-*.json of its own protocol with
     the most episodes (then the newest). A file that does not read as a final result (damaged,
     cut short, or an interrupted evaluation's) is left out, named in `damaged` and through `warn`;
     `partial-eval-*.json` (what an interrupted `eval` keeps) is never read."""
-    frames = int(np.nanmax(run.train["frames"])) if len(run.train["frames"]) else 0
-    summary = run.path / rundir.SUMMARY_FILE
-    try:
-        frames = max(frames, int(json.loads(summary.read_text())["frames"]))
-    except (OSError, ValueError, KeyError, TypeError):
-        pass
+    frames = trained_frames(run)
     candidates, damaged = [], []
     for path in sorted(run.path.glob(rundir.EVAL_GLOB)):
         data, problem = read_evaluation(path)
@@ -249,11 +256,11 @@ def published_frames(run: RunData) -> int:
 
 def _minatar_return(run: RunData, run_frames: int) -> str:
     """The run's training return at its paper's frame count (or where it stands) against the paper's.
-    `run_frames`: the frames the run has trained."""
+    `run_frames`: the frames the run has trained (`trained_frames`)."""
     frames, length = published_frames(run), run.config.total_frames
     at = training_return(run.episodes["frames"], run.episodes["score"], frames)
     dqn, random = minatar_reference(run.config.game, "dqn"), minatar_reference(run.config.game, "random")
-    trained = int(np.nanmax(run.episodes["frames"])) if len(run.episodes["frames"]) else 0
+    trained = run_frames
     if trained >= frames:
         short = ""
     elif length >= frames:
@@ -348,7 +355,7 @@ def minatar_results(runs: list[RunData]) -> tuple[dict[str, dict[str, list[float
         if at is not None:
             key = (run.config.game, run.config.preset)
             results.setdefault(key[0], {}).setdefault(key[1], []).append(at[0])
-            reached = min(limit, int(np.nanmax(run.episodes["frames"])))
+            reached = min(limit, trained_frames(run))
             frames[key] = min(frames.get(key, reached), reached)
     return results, frames
 
