@@ -310,6 +310,35 @@ def test_noisy_layer_noise_shapes_factorization_and_mean_weights(rows):
     assert set(layer.state_dict()) == {"weight_mu", "weight_sigma", "bias_mu", "bias_sigma"}  # noise not saved
 
 
+def test_same_noisy_weights_builds_once_for_the_update_and_never_serves_stale_ones(monkeypatch):
+    from atari_dqn.learning import noisy
+
+    layer = NoisyLinear(5, 3, sigma0=0.5)
+    g = torch.Generator().manual_seed(2)
+    layer.reset_noise(g)
+    states, next_states = torch.randn(32, 5), torch.randn(32, 5)
+    with torch.no_grad():
+        want = layer(next_states)  # the same layer, noise and input, outside the block
+    builds = []
+    real = torch.addcmul
+    monkeypatch.setattr(noisy.torch, "addcmul", lambda *a, **k: builds.append(1) or real(*a, **k))
+    with noisy.same_noisy_weights([layer]):
+        layer(states).sum().backward()  # the update's minibatch, with gradients: builds and keeps
+        with torch.no_grad():
+            got = layer(next_states)  # Double's choice of a*: served the kept weight
+        assert len(builds) == 1
+        torch.testing.assert_close(got, want, rtol=0, atol=0)
+        layer.reset_noise(g)  # fresh noise inside the block: built again, never the old weight
+        with torch.no_grad():
+            fresh = layer(next_states)
+        assert len(builds) == 2 and not torch.allclose(fresh, want)
+    assert layer._kept is None  # nothing held past the block
+    with torch.no_grad():
+        layer(next_states)
+        layer(next_states)
+    assert len(builds) == 4  # outside it, each minibatch builds its own
+
+
 def test_noisy_network_eval_mode_follows_noisy_eval():
     for setting, noise_in_eval in (("noise", True), ("mean", False)):
         net = build_network(make_config("noisy", {"noisy_eval": setting, "precision": "fp32"}), 6)

@@ -36,6 +36,7 @@ import torch.nn.functional as F
 
 from atari_dqn.config import Config
 from atari_dqn.learning.networks import QNetwork, build_network
+from atari_dqn.learning.noisy import same_noisy_weights
 from atari_dqn.learning.optimizers import ADDED_GROUP_KEYS, IMPLEMENTATION_KEYS, check_state, make_optimizer
 from atari_dqn.learning.replay import Batch
 from atari_dqn.learning.staging import MinibatchStage
@@ -195,10 +196,11 @@ class Agent:
         function of the networks' parameters, the inputs and the draws: `stacked.py` maps it over seeds."""
         states, actions, weights = inputs["states"], inputs["actions"], inputs.get("weights")
         value = self.value
-        predicted = take(self.online.outputs(states, draws.taus), actions)  # (B, M): Z(s, a)
-        with torch.no_grad():
-            targets = self.targets(states, actions, inputs["returns"], inputs["discounts"], inputs["next_states"],
-                                   draws)  # (B, M')
+        with same_noisy_weights(self.online.noisy_layers):  # Double's a* reuses the online noisy weights
+            predicted = take(self.online.outputs(states, draws.taus), actions)  # (B, M): Z(s, a)
+            with torch.no_grad():
+                targets = self.targets(states, actions, inputs["returns"], inputs["discounts"],
+                                       inputs["next_states"], draws)  # (B, M')
         per_sample = value.loss(predicted, targets, draws.taus)
         weighted = per_sample if weights is None else weights * per_sample
         loss = weighted.sum() if self.config.loss_reduction == "sum" else weighted.mean()
