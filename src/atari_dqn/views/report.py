@@ -260,8 +260,7 @@ def _minatar_return(run: RunData, run_frames: int) -> str:
     frames, length = published_frames(run), run.config.total_frames
     at = training_return(run.episodes["frames"], run.episodes["score"], frames)
     dqn, random = minatar_reference(run.config.game, "dqn"), minatar_reference(run.config.game, "random")
-    trained = run_frames
-    if trained >= frames:
+    if run_frames >= frames:
         short = ""
     elif length >= frames:
         short = f" (the run has not reached {frames:,} frames yet)"
@@ -271,7 +270,7 @@ def _minatar_return(run: RunData, run_frames: int) -> str:
         short = f" (the run has not reached its {length:,} frames yet; the paper's run is {frames:,})"
     rows = [["this run", "" if at is None else f"{at[0]:.2f}",
              "no training episode has ended yet" if at is None else
-             f"mean of the last {at[1]} training episodes by {min(frames, trained):,} frames" + short]]
+             f"mean of the last {at[1]} training episodes by {min(frames, run_frames):,} frames" + short]]
     if dqn is not None:
         rows.append([dqn.label, f"≈{dqn.value:g}", f"{dqn.statistic}; {dqn.seeds} seeds; {dqn.approximate}"])
     if random is not None:
