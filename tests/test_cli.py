@@ -665,3 +665,62 @@ def test_a_flag_and_a_set_that_disagree_are_refused(capsys, tmp_path, flag, key)
     line = run_error(capsys, "train", flag, "8", "--set", f"{key}=16", "--run-dir", str(tmp_path / "r"))
     assert flag in line and key in line and "disagree" in line
     assert not (tmp_path / "r").exists()
+
+
+_LOADED_COMPILER = """
+import sys
+from atari_dqn.cli import main
+code = main(sys.argv[1:])
+print("compiler loaded:", "torch._dynamo" in sys.modules)
+sys.exit(code)
+"""
+
+
+def test_the_command_line_trains_the_rmsprop_agents_without_loading_torch_s_compiler(tmp_path, cli_env):
+    """`atari-dqn train` of an RMSProp agent never imports torch._dynamo (2 s of a short command);
+    the library imported by another program leaves torch's wrappers as they are (they load it)."""
+    import subprocess
+    import sys
+
+    command = ["train", "--game", "catch", "--frames", "800", "--envs", "2", "--run-dir", str(tmp_path / "run"),
+               "--no-progress", "--device", "cpu", "--set", "replay_start_steps=100", "--set", "batch_size=4",
+               "--set", "replay_capacity_steps=2000"]
+    proc = subprocess.run([sys.executable, "-c", _LOADED_COMPILER, *command], capture_output=True, text=True,
+                          env=cli_env, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert "compiler loaded: False" in proc.stdout and "updates" in proc.stdout  # it made updates
+    library = ("import sys, torch\nfrom atari_dqn.learning.optimizers import DeepMindRMSprop\n"
+               "p = torch.nn.Parameter(torch.ones(3))\nDeepMindRMSprop([p]).zero_grad()\n"
+               "print('compiler loaded:', 'torch._dynamo' in sys.modules)")
+    proc = subprocess.run([sys.executable, "-c", library], capture_output=True, text=True, env=cli_env, timeout=300)
+    assert "compiler loaded: True" in proc.stdout, proc.stderr
+
+
+def test_methods_without_the_compiler_wrapper_behave_as_torch_s():
+    """After `without_compiler_import` the four wrapped methods are the plain ones: a step, a state
+    round trip and zero_grad give what they gave before."""
+    import subprocess
+    import sys
+
+    script = """
+import sys, torch
+from atari_dqn.learning import optimizers
+changed = optimizers.without_compiler_import() if sys.argv[1] == "on" else 0
+torch.manual_seed(0)
+net = torch.nn.Linear(4, 2)
+opt = optimizers.DeepMindRMSprop(net.parameters(), lr=0.01)
+for _ in range(3):
+    opt.zero_grad()
+    net(torch.randn(8, 4)).square().mean().backward()
+    opt.step()
+opt.zero_grad()
+state = opt.state_dict()
+opt.load_state_dict(state)
+print(changed, all(p.grad is None for p in net.parameters()), 'torch._dynamo' in sys.modules)
+print(repr([round(float(v), 12) for v in torch.cat([p.detach().flatten() for p in net.parameters()])]))
+"""
+    outs = {mode: subprocess.run([sys.executable, "-c", script, mode], capture_output=True, text=True, timeout=300)
+            for mode in ("on", "off")}
+    on, off = (outs[m].stdout.splitlines() for m in ("on", "off"))
+    assert on[0] == "4 True False" and off[0] == "0 True True", (on, off, outs["on"].stderr)
+    assert on[1] == off[1]

@@ -22,6 +22,7 @@ import re
 import shlex
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -84,9 +85,10 @@ class Session:
             self.log.append(f"atari-dqn {shlex.join(args)} -> planned {len(specs)} runs (not run)")
             return
         args = self._budget(args)
+        started_s = time.monotonic()
         proc = subprocess.run([sys.executable, "-m", "atari_dqn.cli", *args], cwd=self.cwd, env=self.env,
                               capture_output=True, text=True, timeout=600)
-        self.log.append(f"atari-dqn {shlex.join(args)} -> {proc.returncode}")
+        self.log.append(f"atari-dqn {shlex.join(args)} -> {proc.returncode} ({time.monotonic() - started_s:.1f} s)")
         if expect_error is not None:
             assert proc.returncode == 2 and proc.stderr.strip() == expect_error, (args, proc.stderr)
             return

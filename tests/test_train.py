@@ -195,16 +195,17 @@ def test_sigint_stops_cleanly_with_a_checkpoint(tmp_path):
 
 
 def test_train_leaves_nothing_in_the_temp_folder(tmp_path, cli_env):
-    """torch makes its compiler's cache folder (TMP/torchinductor_USER) when the first optimizer is
-    built, though nothing is compiled: the command removes it again when it made it empty."""
+    """torch makes its compiler's cache folder (TMP/torchinductor_USER) when Adam first steps (it
+    imports the compiler), though nothing is compiled: the command removes it again when it made it
+    empty. (`der` on Catch: an Adam agent whose updates start at once.)"""
     import shutil
     import tempfile
 
     temp = Path(tempfile.mkdtemp(prefix="t", dir=tmp_path))
     env = {key: value for key, value in cli_env.items() if key != "TORCHINDUCTOR_CACHE_DIR"}
     try:
-        proc = subprocess.run([sys.executable, "-m", "atari_dqn.cli", "train", "--game", "catch", "--frames", "800",
-                               "--envs", "2", "--run-dir", str(tmp_path / "run"), "--no-progress", "--device", "cpu",
+        proc = subprocess.run([sys.executable, "-m", "atari_dqn.cli", "train", "--agent", "der", "--game", "catch",
+                               "--frames", "800", "--run-dir", str(tmp_path / "run"), "--no-progress", "--device", "cpu",
                                "--set", "replay_start_steps=100", "--set", "batch_size=4",
                                "--set", "replay_capacity_steps=2000"],
                               capture_output=True, text=True, env={**env, "TMPDIR": str(temp)}, timeout=300)

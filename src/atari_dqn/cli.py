@@ -222,10 +222,10 @@ def main(argv: list[str] | None = None) -> int:
 
 @contextlib.contextmanager
 def _no_empty_torch_cache() -> Iterator[None]:
-    """Leave no empty `torchinductor_USER/` in the temp folder. torch imports torch._dynamo when the
-    first optimizer is made (its methods are wrapped to keep the compiler out), and that import
-    creates the compiler's cache folder, though nothing here is ever compiled (a sweep's Ray workers
-    make it too). A folder that was not there when the command started and is empty at its end is
+    """Leave no empty `torchinductor_USER/` in the temp folder. torch's Adam imports torch._dynamo in its
+    first step (and without `optimizers.without_compiler_import`, every optimizer when it is made),
+    and that import creates the compiler's cache folder, though nothing here is ever compiled (a
+    sweep's Ray workers make it too). A folder that was not there when the command started and is empty at its end is
     removed; one that was there before, or holds anything, stays."""
     import getpass
     import os
@@ -251,6 +251,10 @@ def _no_empty_torch_cache() -> Iterator[None]:
 def _main(argv: list[str] | None) -> int:
     try:
         args = build_parser().parse_args(argv)
+        if args.command in ("train", "bench", "sweep"):  # the commands that make optimizers
+            from atari_dqn.learning.optimizers import without_compiler_import
+
+            without_compiler_import()
         code = COMMANDS[args.command](args)
         sys.stdout.flush()  # inside the try: a reader that left (`| head`) ends quietly below
         return code

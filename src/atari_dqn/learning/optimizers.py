@@ -165,6 +165,36 @@ IMPLEMENTATION_KEYS = ("fused", "foreach", "capturable", "differentiable")
 ADDED_GROUP_KEYS = {"epsilon_outside": False}
 
 
+def without_compiler_import() -> int:
+    """Keep torch's compiler unloaded in a process that never compiles; returns how many methods it
+    changed.
+
+    torch wraps four of `torch.optim.Optimizer`'s methods (add_param_group, zero_grad, state_dict,
+    load_state_dict) so that `torch.compile` leaves them out, and the wrapper imports torch._dynamo
+    on its first call: 2 s of imports on this project's CPUs, a third of a short `train` command's
+    time, for a compiler nothing here uses (and every call after that goes through the compiler's
+    skip context). The wrapper keeps the function it calls in the wrapped function's attribute
+    `__dynamo_disable`, made on the first call; setting it to the wrapped function itself up front
+    makes every call the plain method, without the import. That spares the whole import to the
+    agents that step with the RMSProp here (Nature DQN and its family, `minatar-dqn`); torch's own
+    optimizers (Adam, RAdam) import the compiler in their `step` regardless, so the Adam agents
+    spare only the skip context. Only the tool's own processes call this
+    (`atari-dqn train`, `bench` and `sweep`, and a sweep's workers): a program that imports the
+    library and compiles its own code keeps torch's wrappers as they are. Where torch's wrapper is
+    not of that shape (another version), nothing is changed and the import happens as before.
+    """
+    changed = 0
+    for method in vars(torch.optim.Optimizer).values():
+        code, wrapped = getattr(method, "__code__", None), getattr(method, "__wrapped__", None)
+        if code is None or wrapped is None or code.co_name != "inner" or "__dynamo_disable" not in code.co_names \
+                or not code.co_filename.endswith("_compile.py"):
+            continue
+        if getattr(wrapped, "__dynamo_disable", None) is None:
+            wrapped.__dynamo_disable = wrapped
+            changed += 1
+    return changed
+
+
 def make_optimizer(params: Iterable[torch.nn.Parameter], config) -> torch.optim.Optimizer:
     """The optimizer a run's config names: DeepMind's centered RMSProp (or plain RMSProp with
     `rmsprop_centered=False`), Adam with its epsilon (the distributional agents' and M-DQN's), or

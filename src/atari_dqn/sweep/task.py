@@ -72,8 +72,10 @@ class Transport:
 def run_one(spec: RunSpec, control: Any = None, transport: Transport | None = None) -> dict[str, Any]:
     """Train (or resume) and evaluate one run; returns its outcome. Never raises for the run's own
     errors: they come back as {"status": "failed", "reason": one line}."""
+    from atari_dqn.learning.optimizers import without_compiler_import
     from atari_dqn.sweep import runstore
 
+    without_compiler_import()  # a worker process of this tool: it compiles nothing
     # Ray's workers block SIGINT; the training loop's stop-with-a-checkpoint needs it delivered
     blocked = signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
     run_dir = Path(spec.run_dir)
@@ -172,9 +174,12 @@ def run_batch(specs: list[RunSpec], control: Any = None, transport: Transport | 
     returns one outcome per run. The runs write into SWEEP_DIR themselves (the driver batches only
     runs that do not travel through Ray). A retry after a lost worker resumes the batch from the
     newest checkpoint its runs share, or, where not all of them saved one yet, starts it anew."""
+    from atari_dqn.learning.optimizers import without_compiler_import
     from atari_dqn.runs import checkpoint
     from atari_dqn.runs.seeds import load_batch_checkpoints
     from atari_dqn.runs.start import resume_seeds, train_seeds
+
+    without_compiler_import()
 
     outcomes = {}
     for spec in specs:  # finished by a lost attempt of this task: its outcome stands
