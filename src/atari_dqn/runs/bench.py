@@ -150,15 +150,22 @@ def train_steps_per_s(config: Config, device: torch.device, seconds: float, warm
                                  batch_size=min(config.batch_size, warmup_steps),
                                  total_frames=10**12, eval_period_frames=0, checkpoint_period_frames=10**12,
                                  heldout_states=100)
+    return _loop_steps_per_s(Trainer, loop_config, device, seconds, start_steps=warmup_steps + 200,
+                             chunk_steps=max(200, int(50 * k)))
+
+
+def _loop_steps_per_s(loop: Any, config: Config, device: torch.device, seconds: float, *, start_steps: int,
+                      chunk_steps: int) -> float:
+    """Agent steps per second of the training loop class `loop` on `config` in a temporary run
+    directory: run to `start_steps` unmeasured, then `chunk_steps` at a time for about `seconds`."""
     with tempfile.TemporaryDirectory() as tmp:
-        trainer = Trainer(loop_config, tmp, device, progress=False, tensorboard=False)
+        trainer = loop(config, tmp, device, progress=False, tensorboard=False)
         try:
-            trainer.run(until_steps=warmup_steps + 200)
-            start_steps, start = trainer.counters.steps, time.perf_counter()
-            step = max(200, int(50 * k))
+            trainer.run(until_steps=start_steps)
+            measured_from, start = trainer.counters.steps, time.perf_counter()
             while time.perf_counter() - start < seconds:
-                trainer.run(until_steps=trainer.counters.steps + step)
-            return (trainer.counters.steps - start_steps) / (time.perf_counter() - start)
+                trainer.run(until_steps=trainer.counters.steps + chunk_steps)
+            return (trainer.counters.steps - measured_from) / (time.perf_counter() - start)
         finally:
             trainer.env.close()
             trainer.metrics.close()
@@ -251,17 +258,8 @@ def rollout_steps_per_s(config: Config, device: torch.device, seconds: float) ->
     per_rollout = config.num_envs * config.pqn_rollout_steps
     loop_config = config.replace(total_frames=10**12, eval_period_frames=0, checkpoint_period_frames=10**12,
                                  heldout_states=100)
-    with tempfile.TemporaryDirectory() as tmp:
-        trainer = RolloutTrainer(loop_config, tmp, device, progress=False, tensorboard=False)
-        try:
-            trainer.run(until_steps=per_rollout)
-            start_steps, start = trainer.counters.steps, time.perf_counter()
-            while time.perf_counter() - start < seconds:
-                trainer.run(until_steps=trainer.counters.steps + per_rollout)
-            return (trainer.counters.steps - start_steps) / (time.perf_counter() - start)
-        finally:
-            trainer.env.close()
-            trainer.metrics.close()
+    return _loop_steps_per_s(RolloutTrainer, loop_config, device, seconds, start_steps=per_rollout,
+                             chunk_steps=per_rollout)
 
 
 def run_pqn_bench(config: Config, *, device: torch.device, seconds: float,

@@ -17,6 +17,7 @@ from atari_dqn.envs.ale import VectorEnv, episode_seeds
 from atari_dqn.errors import UserError
 from atari_dqn.learning.schedules import training_epsilon
 from atari_dqn.runs import checkpoint, rundir
+from atari_dqn.runs.cpu import cpu_setup
 from atari_dqn.runs.evaluate import periodic_evaluation
 from atari_dqn.runs.metrics import MetricsWriter
 from atari_dqn.runs.progress import Progress
@@ -59,6 +60,18 @@ class RunLoop:
         save_config(self.config, self.run_dir / rundir.CONFIG_FILE, num_actions=self.env.num_actions)
         self.metrics = MetricsWriter(self.run_dir, tensorboard=tensorboard,
                                      resume_from=None if resume_state is None else resume_state["metrics"])
+
+    def run(self, until_steps: int | None = None) -> TrainResult:
+        """Train until `total_frames` (or `until_steps` agent steps, or a stop signal; a rollout loop
+        stops at the first rollout boundary at or past `until_steps`)."""
+        try:
+            with cpu_setup(self.config, self.device):
+                return self._run(until_steps)
+        except OSError as e:  # a metrics file on a full disk (checkpoint and model errors say more themselves)
+            raise checkpoint.write_failed(self.run_dir, e.filename or "a file of the run", e) from None
+
+    def _run(self, until_steps: int | None) -> TrainResult:
+        raise NotImplementedError  # each loop's own
 
     @property
     def frames(self) -> int:

@@ -23,7 +23,6 @@ from atari_dqn.config import Config
 from atari_dqn.envs.ale import PROTOCOLS, VectorEnv, make_env
 from atari_dqn.learning.pqn import PQNLearner, learning_rate_at, q_lambda_targets
 from atari_dqn.runs import checkpoint, rundir
-from atari_dqn.runs.cpu import cpu_setup
 from atari_dqn.runs.loop import RunLoop
 from atari_dqn.runs.progress import Progress
 from atari_dqn.runs.state import Counters, resume_config
@@ -91,15 +90,6 @@ class RolloutTrainer(RunLoop):
         return c.run_steps // (c.num_envs * c.pqn_rollout_steps) * c.pqn_epochs * c.pqn_minibatches
 
     # ----------------------------------------------------------------- the loop
-    def run(self, until_steps: int | None = None) -> TrainResult:
-        """Train until `total_frames` (or the first rollout boundary at or past `until_steps` agent
-        steps, or a stop signal)."""
-        try:
-            with cpu_setup(self.config, self.device):
-                return self._run(until_steps)
-        except OSError as e:  # a metrics file on a full disk (checkpoint and model errors say more themselves)
-            raise checkpoint.write_failed(self.run_dir, e.filename or "a file of the run", e) from None
-
     def _run(self, until_steps: int | None) -> TrainResult:
         c, n = self.config, self.counters
         total_steps = c.run_steps

@@ -23,7 +23,6 @@ from atari_dqn.learning.agent import Agent, Learned
 from atari_dqn.learning.replay import Batch, check_memory, make_replay
 from atari_dqn.learning.schedules import priority_beta
 from atari_dqn.runs import checkpoint, rundir
-from atari_dqn.runs.cpu import cpu_setup
 from atari_dqn.runs.loop import RunLoop
 from atari_dqn.runs.progress import Progress, learning_seconds_per_frame
 from atari_dqn.runs.state import Counters, resume_config
@@ -85,14 +84,6 @@ class Trainer(RunLoop):
                    resume_state=state, replay_file=replay_file, state_file=source)
 
     # ----------------------------------------------------------------- the loop
-    def run(self, until_steps: int | None = None) -> TrainResult:
-        """Train until `total_frames` (or `until_steps` agent steps, or a stop signal)."""
-        try:
-            with cpu_setup(self.config, self.device):
-                return self._run(until_steps)
-        except OSError as e:  # a metrics file on a full disk (checkpoint and model errors say more themselves)
-            raise checkpoint.write_failed(self.run_dir, e.filename or "a file of the run", e) from None
-
     def _run(self, until_steps: int | None) -> TrainResult:
         total_steps = self.total_steps
         stop_steps = total_steps if until_steps is None else min(until_steps, total_steps)
