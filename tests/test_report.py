@@ -172,3 +172,12 @@ def test_an_evaluation_marked_partial_is_not_taken_for_a_final_one(tmp_path, cap
     text, err = _report(run, tmp_path, capsys)
     assert "777" not in text and "partial" in text and any("partial" in line and EVAL_NAME in line
                                                             for line in err.splitlines())
+
+
+def test_a_log_row_left_out_is_said_as_plot_says_it(tmp_path, capsys):
+    """A half-written last row of a run still training is left out of the page, and the report says so
+    on stderr (as `plot` does), so that the missing episode is not read as the run's data."""
+    header = "frames,steps,updates,env,score,length_frames\n"
+    run = _fake_run(tmp_path / "r", game="catch", episodes=header + "400,100,0,0,5.0,400\n800,20")
+    _, err = _report(run, tmp_path, capsys)
+    assert f"note: {run}: 1 CSV row(s) left out (half written or damaged)" in err

@@ -157,6 +157,14 @@ def _runs_and_out(args: argparse.Namespace, name: str):
     return runs, args.out or (args.runs[0] / name if len(args.runs) == 1 else Path(name))
 
 
+def _note_skipped_rows(runs) -> None:
+    """Say which runs' logs had rows that `plot` and `report` left out, so a gap is not read as data."""
+    for run in runs:
+        if run.skipped_rows:
+            print(f"note: {run.path}: {run.skipped_rows} CSV row(s) left out (half written or damaged)",
+                  file=sys.stderr)
+
+
 def cmd_plot(args: argparse.Namespace) -> int:
     from atari_dqn.views.plots import plot_runs
 
@@ -165,10 +173,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
         written = plot_runs(runs, out, warn=lambda message: print(message, file=sys.stderr))
     except OSError as e:
         raise UserError(f"cannot write the figures to {out}: {e.strerror or e}") from None
-    for run in runs:
-        if run.skipped_rows:
-            print(f"note: {run.path}: {run.skipped_rows} CSV row(s) left out (half written or damaged)",
-                  file=sys.stderr)
+    _note_skipped_rows(runs)
     for path in written:
         print(f"wrote {path}")
     return 0
@@ -241,6 +246,7 @@ def cmd_report(args: argparse.Namespace) -> int:
         page = write_report(runs, out, warn=lambda message: print(message, file=sys.stderr))
     except OSError as e:
         raise UserError(f"cannot write the report to {out}: {e.strerror or e}") from None
+    _note_skipped_rows(runs)
     print(f"wrote {page} (open it in a browser; it needs no network)")
     return 0
 
