@@ -4,6 +4,7 @@ import csv
 import errno
 import os
 import random
+import shutil
 import signal
 import subprocess
 import sys
@@ -60,7 +61,9 @@ def without_timing(table):
 @pytest.mark.parametrize("game, precision, overlap", [("catch", "fp32", "off"), ("catch", "bf16", "off"),
                                                      ("demon_attack", "auto", "off"), ("demon_attack", "fp32", "on")])
 def test_stopped_and_resumed_run_equals_an_uninterrupted_one_bit_for_bit(tmp_path, cpu, game, precision, overlap):
-    """Also with the envs stepping (ale-py's send/recv) while the learner updates."""
+    """Also with the envs stepping (ale-py's send/recv) while the learner updates; and with the run
+    directory moved before it resumes (to another disk, or another machine): nothing in it names
+    where it was."""
     config = small_config(game, precision=precision, overlap_env=overlap)
     if precision == "bf16" and not cpu_has_bf16():  # emulated bf16 is slow: 40 updates on each side of the stop
         config = small_config(game, precision=precision, total_frames=4 * 1_010, replay_start_steps=690)
@@ -72,13 +75,15 @@ def test_stopped_and_resumed_run_equals_an_uninterrupted_one_bit_for_bit(tmp_pat
     first.save_checkpoint()
     first.metrics.close()
     first.env.close()
-    resumed = Trainer.resume(tmp_path / "split", cpu, progress=False, tensorboard=False)
+    shutil.move(tmp_path / "split", tmp_path / "moved")
+    resumed = Trainer.resume(tmp_path / "moved", cpu, progress=False, tensorboard=False)
     assert resumed.counters.steps == 850
     resumed.run()
 
     same_state(straight, resumed)
     for name in ("episodes.csv", "train.csv"):
-        assert without_timing(rows(tmp_path / "split" / name)) == without_timing(rows(tmp_path / "straight" / name))
+        assert without_timing(rows(tmp_path / "moved" / name)) == without_timing(rows(tmp_path / "straight" / name))
+    assert not (tmp_path / "split").exists()  # nothing was written where the run used to be
 
 
 def test_resume_without_a_saved_replay_memory_refills_it_first(tmp_path, cpu, capsys):
