@@ -75,3 +75,46 @@ def test_the_report_preset_cites_the_student_report_by_its_title():
     train = next(a for a in build_parser()._actions if a.dest == "command").choices["train"]
     (preset,) = [a for a in train._actions if a.dest == "preset"]
     assert "student report" in preset.help and REPORT_TITLE.split(":")[0] in preset.help
+
+
+def _result_rows() -> list[dict[str, str]]:
+    """The rows of the README's result tables (under "Results against the papers") as {header: cell}."""
+    readme = (ROOT / "README.md").read_text()
+    section = readme[readme.index("### Results against the papers"):readme.index("\n## ", readme.index(
+        "### Results against the papers"))]
+    rows, header = [], None
+    for line in section.splitlines():
+        if not line.startswith("|"):
+            header = None
+            continue
+        cells = [cell.strip() for cell in line.strip().strip("|").split("|")]
+        if header is None:
+            header = [cell.split(" (")[0] for cell in cells]
+        elif not set(cells[0]) <= set("-: "):
+            rows.append(dict(zip(header, cells, strict=True)))
+    return rows
+
+
+def test_every_result_the_readme_shows_is_what_its_logs_in_results_give():
+    """A number in the results tables is read off the run's own logs, kept under results/ (the run's
+    config.json and CSV files), with the reading `report` uses: the training return at the paper's
+    frame count (or where the run stands), and the frames trained. Every kept run has its row."""
+    from atari_dqn.envs.games import display_name
+    from atari_dqn.runs.rundata import load_run
+    from atari_dqn.views.report import published_frames, trained_frames
+    from atari_dqn.views.statistics import training_return
+
+    rows = _result_rows()
+    assert rows and all({"game", "agent", "training return", "at frames", "logs"} <= row.keys() for row in rows)
+    kept = {row["logs"].strip("`"): row for row in rows if row["logs"].startswith("`results/")}
+    assert sorted(kept) == sorted(str(p.relative_to(ROOT)) for p in (ROOT / "results").glob("*/*") if p.is_dir())
+    for path, row in kept.items():
+        run = load_run(ROOT / path)
+        assert run.skipped_rows == 0, path
+        assert row["game"] == display_name(run.config.game) and row["agent"] == f"`{run.config.preset}`", path
+        assert path.endswith(f"-seed{run.config.seed}")
+        frames = min(trained_frames(run), published_frames(run))
+        value, _ = training_return(run.episodes["frames"], run.episodes["score"], published_frames(run))
+        assert row["training return"].strip("*") == f"{value:.2f}", (path, row["training return"], value)
+        assert row["at frames"].split(" ")[0] == f"{frames:,}", (path, row["at frames"], frames)
+        assert ("(done)" in row["at frames"]) == (trained_frames(run) >= run.config.total_frames), path
