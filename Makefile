@@ -34,7 +34,8 @@ eval: install
 tensorboard: install
 	$(BIN)/tensorboard --logdir $(dir $(RUN))
 
-# `make test` stays under 15 minutes on 2 cores (CI runs it); `make test-learning` runs each
+# `make test` takes 12 to 20 minutes on 2 cores (CI runs it): 11.5 on a later-generation EPYC, 20.4 on
+# one of the first Zen generation. `make test-learning` runs each
 # successor agent learning Catch to DQN's bar, and minatar-dqn learning MinAtar Breakout. Both run one single-threaded pytest worker per
 # core: on 2 cores two one-thread processes do 1.7x the work of one two-thread process.
 TEST_WORKERS ?= auto
