@@ -30,26 +30,23 @@ from atari_dqn.envs.games import display_name
 from atari_dqn.runs import checkpoint, rundir
 from atari_dqn.runs.rundata import load_run
 from atari_dqn.views.report import published_frames, trained_frames
-from atari_dqn.views.statistics import training_return
+from atari_dqn.views.statistics import training_return, training_seconds
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
 def running_seconds(frames: np.ndarray, rates: np.ndarray) -> float:
-    """Seconds of training from train.csv, a row paused by SIGSTOP counted at the median rate."""
-    spans = np.diff(np.asarray(frames, dtype=float), prepend=0.0)
+    """Seconds of training from train.csv (`training_seconds`), a row paused by SIGSTOP counted at the median rate."""
     rates = np.asarray(rates, dtype=float)
     if len(rates) == 0:
         return 0.0
     median = float(np.median(rates))
-    rates = np.where(rates < 0.3 * median, median, rates)
-    return float(np.sum(spans / rates))
+    return training_seconds(frames, np.where(rates < 0.3 * median, median, rates)) or 0.0
 
 
 def keep(run_dir: Path, suite: str, root: Path = ROOT) -> Path:
     """Copy one run into ROOT/results/SUITE/NAME; returns the new folder."""
-    config = rundir.marker(run_dir / rundir.CONFIG_FILE)
-    if config is None:
+    if rundir.marker(run_dir / rundir.CONFIG_FILE) is None:
         raise SystemExit(f"{run_dir} is not an atari-dqn run directory (no config.json of one)")
     run = load_run(run_dir)
     name = rundir.default_run_dir(run.config).name
