@@ -12,11 +12,16 @@ logs (training return, at frames) and the running time: train.csv's rows, each s
 the rate it logged, with rows slower than 0.3 of the run's median rate (a process paused with
 SIGSTOP while the test suite ran) counted at the median rate.
 
+`--logs-only` keeps the logs and neither checkpoint nor model: for a run whose checkpoint is too
+big to add to the repository's history every session (Revisiting Rainbow's is 21 MB: 1.1M
+parameters, their Adam moments and the target copy), which then resumes only from the machine's
+own disk.
+
 To resume a kept run elsewhere: copy its folder out of the repository and resume the copy,
     cp -r results/minatar/MinAtar-Asterix-minatar-dqn-seed0 /work/minatar-runs/
     OMP_NUM_THREADS=1 atari-dqn train --resume /work/minatar-runs/MinAtar-Asterix-minatar-dqn-seed0 --no-progress
 
-Usage: python scripts/keep_results.py RUN_DIR [RUN_DIR ...] [--suite minatar]
+Usage: python scripts/keep_results.py RUN_DIR [RUN_DIR ...] [--suite minatar] [--logs-only]
 """
 
 import argparse
@@ -44,8 +49,8 @@ def running_seconds(frames: np.ndarray, rates: np.ndarray) -> float:
     return training_seconds(frames, np.where(rates < 0.3 * median, median, rates)) or 0.0
 
 
-def keep(run_dir: Path, suite: str, root: Path = ROOT) -> Path:
-    """Copy one run into ROOT/results/SUITE/NAME; returns the new folder."""
+def keep(run_dir: Path, suite: str, root: Path = ROOT, logs_only: bool = False) -> Path:
+    """Copy one run into ROOT/results/SUITE/NAME (with `logs_only`, no checkpoint or model); returns the new folder."""
     if rundir.marker(run_dir / rundir.CONFIG_FILE) is None:
         raise SystemExit(f"{run_dir} is not an atari-dqn run directory (no config.json of one)")
     run = load_run(run_dir)
@@ -58,10 +63,11 @@ def keep(run_dir: Path, suite: str, root: Path = ROOT) -> Path:
     for path in [run_dir / n for n in names] + sorted(run_dir.glob(rundir.EVAL_GLOB)):
         if path.is_file():
             shutil.copy2(path, tmp / path.name)
-    if trained_frames(run) >= run.config.total_frames:
+    finished = trained_frames(run) >= run.config.total_frames
+    if finished and not logs_only:
         if (run_dir / rundir.MODEL_FILE).is_file():
             shutil.copy2(run_dir / rundir.MODEL_FILE, tmp / rundir.MODEL_FILE)
-    else:
+    elif not logs_only:
         newest = checkpoint.complete_checkpoints(run_dir)
         if not newest:
             raise SystemExit(f"{run_dir} has no complete checkpoint to keep (stop it with Ctrl-C or SIGINT first)")
@@ -94,8 +100,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("runs", nargs="+", type=Path, help="run directories")
     parser.add_argument("--suite", default="minatar", help="the folder under results/ (default minatar)")
+    parser.add_argument("--logs-only", action="store_true", help="keep the logs, neither checkpoint nor model")
     args = parser.parse_args()
-    kept = [keep(run_dir, args.suite) for run_dir in args.runs]
+    kept = [keep(run_dir, args.suite, logs_only=args.logs_only) for run_dir in args.runs]
     for path in kept:
         print(row(path))
     print(json.dumps({str(p.relative_to(ROOT)): sum(f.stat().st_size for f in p.rglob("*") if f.is_file())

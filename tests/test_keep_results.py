@@ -45,6 +45,11 @@ def test_a_kept_run_resumes_from_a_copy_of_its_folder_exactly_and_a_finished_one
     cells = keep_results.row(kept, root=repo).split(" | ")
     assert 3_000 < int(cells[3].replace(",", "")) <= 4 * 850 and cells[4].endswith("so far") and cells[5].startswith("`results/minatar/")
 
+    logs = keep_results.keep(tmp_path / "machine-a" / "run", "logs-only", root=repo, logs_only=True)
+    assert not (logs / "checkpoints").exists() and not (logs / "model.safetensors").exists()
+    assert keep_results.row(logs, root=repo).split(" | ")[2:4] == cells[2:4]  # the same numbers from the logs alone
+    shutil.rmtree(repo / "results" / "logs-only")
+
     shutil.copytree(kept, tmp_path / "machine-b" / "run")
     resumed = Trainer.resume(tmp_path / "machine-b" / "run", cpu, progress=False, tensorboard=False)
     assert resumed.counters.steps == 850
