@@ -63,11 +63,12 @@ def keep(run_dir: Path, suite: str, root: Path = ROOT, logs_only: bool = False) 
     for path in [run_dir / n for n in names] + sorted(run_dir.glob(rundir.EVAL_GLOB)):
         if path.is_file():
             shutil.copy2(path, tmp / path.name)
-    finished = trained_frames(run) >= run.config.total_frames
-    if finished and not logs_only:
+    if logs_only:
+        pass  # the logs above are all that is kept
+    elif trained_frames(run) >= run.config.total_frames:
         if (run_dir / rundir.MODEL_FILE).is_file():
             shutil.copy2(run_dir / rundir.MODEL_FILE, tmp / rundir.MODEL_FILE)
-    elif not logs_only:
+    else:
         newest = checkpoint.complete_checkpoints(run_dir)
         if not newest:
             raise SystemExit(f"{run_dir} has no complete checkpoint to keep (stop it with Ctrl-C or SIGINT first)")
