@@ -12,10 +12,11 @@ logs (training return, at frames) and the running time: train.csv's rows, each s
 the rate it logged, with rows slower than 0.3 of the run's median rate (a process paused with
 SIGSTOP while the test suite ran) counted at the median rate.
 
-`--logs-only` keeps the logs and neither checkpoint nor model: for a run whose checkpoint is too
-big to add to the repository's history every session (Revisiting Rainbow's is 21 MB: 1.1M
-parameters, their Adam moments and the target copy), which then resumes only from the machine's
-own disk.
+A checkpoint goes into the repository's history each time a run is kept, so an unfinished run
+costs its checkpoint's size per session: about 5 MB for `minatar-dqn` (its replay memory included),
+21-23 MB for Revisiting Rainbow's Rainbow (1.1M parameters, their Adam moments and the target copy,
+18.7 MB, and its replay memory). `--logs-only` keeps the logs and neither checkpoint nor model, for
+a run that will not be resumed on another machine: it then resumes only from its own machine's disk.
 
 To resume a kept run elsewhere: copy its folder out of the repository and resume the copy,
     cp -r results/minatar/MinAtar-Asterix-minatar-dqn-seed0 /work/minatar-runs/
