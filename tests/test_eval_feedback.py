@@ -156,11 +156,17 @@ def test_a_ctrl_c_inside_sigint_deferred_acts_once_the_block_has_run():
     """An episode is kept and printed together, or neither: the Ctrl-C waits for both."""
     from atari_dqn.runs.progress import sigint_deferred
 
-    handler = signal.getsignal(signal.SIGINT)
-    ran = []
-    with pytest.raises(KeyboardInterrupt):
-        with sigint_deferred():
-            signal.raise_signal(signal.SIGINT)
-            ran.append("kept")
-            ran.append("printed")
-    assert ran == ["kept", "printed"] and signal.getsignal(signal.SIGINT) is handler
+    # Python's own Ctrl-C handler, whatever another test left in this worker (Ray's start-up may
+    # set SIGINT to SIG_IGN in its process)
+    outer = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        handler = signal.getsignal(signal.SIGINT)
+        ran = []
+        with pytest.raises(KeyboardInterrupt):
+            with sigint_deferred():
+                signal.raise_signal(signal.SIGINT)
+                ran.append("kept")
+                ran.append("printed")
+        assert ran == ["kept", "printed"] and signal.getsignal(signal.SIGINT) is handler
+    finally:
+        signal.signal(signal.SIGINT, outer)
