@@ -113,6 +113,7 @@ def test_every_result_the_readme_shows_is_what_its_logs_in_results_give():
         assert run.skipped_rows == 0, path
         assert row["game"] == display_name(run.config.game) and row["agent"] == f"`{run.config.preset}`", path
         assert path.endswith(f"-seed{run.config.seed}")
+        assert row.get("seed", "0") == str(run.config.seed), (path, row.get("seed"))
         frames = min(trained_frames(run), published_frames(run))
         value, _ = training_return(run.episodes["frames"], run.episodes["score"], published_frames(run))
         assert row["training return"].strip("*") == f"{value:.2f}", (path, row["training return"], value)
