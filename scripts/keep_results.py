@@ -10,7 +10,8 @@ one whole.
 Then it prints, per run, the cells of the README table that tests/test_docs.py checks against these
 logs (training return, at frames) and the running time: train.csv's rows, each span of frames over
 the rate it logged, with rows slower than 0.3 of the run's median rate (a process paused with
-SIGSTOP while the test suite ran) counted at the median rate.
+SIGSTOP while the test suite ran) counted at the median rate. For the minatar suite it then prints
+the table over seeds: each game's finished `minatar-dqn` runs in results/minatar, mean ± standard error.
 
 A checkpoint goes into the repository's history each time a run is kept, so an unfinished run
 costs its checkpoint's size per session: about 5 MB for `minatar-dqn` (its replay memory included),
@@ -35,7 +36,8 @@ import numpy as np
 from atari_dqn.envs.games import display_name
 from atari_dqn.runs import checkpoint, rundir
 from atari_dqn.runs.rundata import load_run
-from atari_dqn.views.report import published_frames, trained_frames
+from atari_dqn.envs.scores import minatar_table
+from atari_dqn.views.report import minatar_results, published_frames, trained_frames
 from atari_dqn.views.statistics import training_return, training_seconds
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -86,16 +88,25 @@ def keep(run_dir: Path, suite: str, root: Path = ROOT, logs_only: bool = False) 
 
 
 def row(path: Path, root: Path = ROOT) -> str:
-    """The README cells these logs give: game, agent, training return, at frames, running time, logs."""
+    """The README cells these logs give: game, agent, seed, training return, at frames, running time, logs."""
     run = load_run(path)
     frames = min(trained_frames(run), published_frames(run))
     value, _ = training_return(run.episodes["frames"], run.episodes["score"], published_frames(run))
     done = " (done)" if trained_frames(run) >= run.config.total_frames else ""
     hours = running_seconds(run.train["frames"], run.train["frames_per_s"]) / 3600
     rate = float(np.median(run.train["frames_per_s"])) if len(run.train["frames_per_s"]) else 0.0
-    cells = [display_name(run.config.game), f"`{run.config.preset}`", f"{value:.2f}", f"{frames:,}{done}",
+    cells = [display_name(run.config.game), f"`{run.config.preset}`", str(run.config.seed), f"{value:.2f}",
+             f"{frames:,}{done}",
              f"≈{hours:.1f} h" + ("" if done else " so far"), f"`{path.relative_to(root)}`"]
     return "| " + " | ".join(cells) + f" |   (median {rate:.0f} frames/s)"
+
+
+def seeds_table(suite: str = "minatar", preset: str = "minatar-dqn", root: Path = ROOT) -> str:
+    """The README's table over seeds: per game, the mean training return (± the standard error) of the
+    finished runs of `preset` kept in results/SUITE, as `report` gives it."""
+    runs = [load_run(p) for p in sorted((root / "results" / suite).glob(f"*-{preset}-seed*")) if p.is_dir()]
+    finished = [run for run in runs if run.config.preset == preset and trained_frames(run) >= run.config.total_frames]
+    return minatar_table(*minatar_results(finished)) if finished else ""
 
 
 def main() -> None:
@@ -107,6 +118,8 @@ def main() -> None:
     kept = [keep(run_dir, args.suite, logs_only=args.logs_only) for run_dir in args.runs]
     for path in kept:
         print(row(path))
+    if args.suite == "minatar":
+        print(seeds_table(args.suite), end="")
     print(json.dumps({str(p.relative_to(ROOT)): sum(f.stat().st_size for f in p.rglob("*") if f.is_file())
                       for p in kept}, indent=1), "bytes")
 

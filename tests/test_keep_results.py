@@ -43,11 +43,12 @@ def test_a_kept_run_resumes_from_a_copy_of_its_folder_exactly_and_a_finished_one
     assert [int(p.name) for p in complete_checkpoints(kept)] == [4 * 850]  # the newest only
     assert not (kept / "tensorboard").exists() and not (kept / ".lock").exists()
     cells = keep_results.row(kept, root=repo).split(" | ")
-    assert 3_000 < int(cells[3].replace(",", "")) <= 4 * 850 and cells[4].endswith("so far") and cells[5].startswith("`results/minatar/")
+    assert cells[2] == "0" and 3_000 < int(cells[4].replace(",", "")) <= 4 * 850
+    assert cells[5].endswith("so far") and cells[6].startswith("`results/minatar/")
 
     logs = keep_results.keep(tmp_path / "machine-a" / "run", "logs-only", root=repo, logs_only=True)
     assert not (logs / "checkpoints").exists() and not (logs / "model.safetensors").exists()
-    assert keep_results.row(logs, root=repo).split(" | ")[2:4] == cells[2:4]  # the same numbers from the logs alone
+    assert keep_results.row(logs, root=repo).split(" | ")[2:5] == cells[2:5]  # the same numbers from the logs alone
     shutil.rmtree(repo / "results" / "logs-only")
 
     shutil.copytree(kept, tmp_path / "machine-b" / "run")
