@@ -78,7 +78,8 @@ def test_the_report_preset_cites_the_student_report_by_its_title():
 
 
 def _result_rows() -> list[dict[str, str]]:
-    """The rows of the README's result tables (under "Results against the papers") as {header: cell}."""
+    """The rows of the README's tables of runs (under "Results against the papers", with a logs column)
+    as {header: cell}."""
     readme = (ROOT / "README.md").read_text()
     section = readme[readme.index("### Results against the papers"):readme.index("\n## ", readme.index(
         "### Results against the papers"))]
@@ -90,7 +91,7 @@ def _result_rows() -> list[dict[str, str]]:
         cells = [cell.strip() for cell in line.strip().strip("|").split("|")]
         if header is None:
             header = [cell.split(" (")[0] for cell in cells]
-        elif not set(cells[0]) <= set("-: "):
+        elif "logs" in header and not set(cells[0]) <= set("-: "):
             rows.append(dict(zip(header, cells, strict=True)))
     return rows
 
@@ -119,3 +120,19 @@ def test_every_result_the_readme_shows_is_what_its_logs_in_results_give():
         assert row["training return"].strip("*") == f"{value:.2f}", (path, row["training return"], value)
         assert row["at frames"].split(" ")[0] == f"{frames:,}", (path, row["at frames"], frames)
         assert ("(done)" in row["at frames"]) == (trained_frames(run) >= run.config.total_frames), path
+
+
+def test_the_readme_s_table_over_seeds_is_the_finished_kept_runs_mean_and_standard_error():
+    """The table over seeds is `report`'s MinAtar table of every finished `minatar-dqn` run kept in
+    results/minatar: each game's seeds, mean ± standard error, at 5M frames."""
+    from atari_dqn.envs.scores import minatar_table
+    from atari_dqn.runs.rundata import load_run
+    from atari_dqn.views.report import minatar_results, trained_frames
+
+    runs = [load_run(p) for p in sorted((ROOT / "results" / "minatar").glob("*-minatar-dqn-seed*"))]
+    finished = [run for run in runs if trained_frames(run) >= run.config.total_frames]
+    assert len({run.config.game for run in finished}) == 5  # every game has a finished seed
+    readme = (ROOT / "README.md").read_text()
+    start = readme.index("| game | random | Young & Tian 2019 DQN")
+    table = readme[start:readme.index("\n\n", start) + 1]
+    assert table == minatar_table(*minatar_results(finished))
