@@ -99,13 +99,19 @@ def test_bench_of_pqn_sets_its_loop_against_its_rollout_bound_and_the_nature_loo
         report["train_frames_per_s"] / report["nature_train_frames_per_s"])
 
 
-def test_bench_of_seed_batches_sets_each_batch_against_one_run(capsys):
+def test_bench_of_seed_batches_sets_each_batch_against_one_run(capsys, monkeypatch):
     pytest.importorskip("minatar", reason="the MinAtar extra (pip install atari-dqn[minatar])")
+    from atari_dqn.runs import cpu
+
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    monkeypatch.setattr(cpu, "TORCH_DEFAULT_THREADS", 2)  # each part timed on the threads it trains with
     assert main(["bench", "--agent", "minatar-dqn", "--seeds", "1,2", "--seconds", "0.2", "--device", "cpu",
                  "--json"]) == 0
     out, err = capsys.readouterr()
     report = json.loads(out)
     assert err.splitlines()[0].startswith("bench: minatar-dqn on minatar/breakout, seeds as a batch of 1, 2")
+    assert report["torch_threads"] == 1 and report["seeds_1_torch_threads"] == 1  # a run alone: one thread
+    assert report["seeds_2_torch_threads"] == 2  # a batch: torch's default
     for count in (1, 2):
         assert report[f"seeds_{count}_update_over_single"] == pytest.approx(
             count * report[f"seeds_{count}_updates_per_s_per_seed"] / report["single_updates_per_s"])

@@ -1,6 +1,6 @@
-"""The threads torch trains with on the CPU (`cpu_threads`): one for MinAtar's small networks unless
-OMP_NUM_THREADS or the setting says otherwise, torch's own count for the Atari torsos, and the
-caller's count given back when training ends."""
+"""The threads torch trains with on the CPU (`cpu_threads`): one for a run of MinAtar's small networks
+unless OMP_NUM_THREADS or the setting says otherwise, torch's own count for a batch of them and for
+the Atari torsos, and the caller's count given back when training ends."""
 
 from __future__ import annotations
 
@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from atari_dqn.config import make_config
-from atari_dqn.runs.start import start_line, train
+from atari_dqn.runs import cpu
+from atari_dqn.runs.start import start_line, train, train_seeds
 from atari_dqn.runs.cpu import cpu_setup, threads_for
 
 CPU, CUDA = torch.device("cpu"), torch.device("cuda")
@@ -36,6 +37,18 @@ def test_minatar_torsos_train_on_one_thread_and_atari_torsos_on_torch_default(tw
     monkeypatch.setenv("OMP_NUM_THREADS", "2")  # the user's choice wins over the automatic one...
     assert threads_for(minatar, CPU) is None
     assert threads_for(minatar.replace(cpu_threads=1), CPU) == 1  # ...and the setting over both
+
+
+def test_a_batch_of_minatar_seeds_takes_torchs_default_count(two_threads, monkeypatch):
+    monkeypatch.setattr(cpu, "TORCH_DEFAULT_THREADS", 3)  # what torch had chosen when the process began
+    minatar = make_config("minatar-dqn")
+    assert threads_for(minatar, CPU, seeds=1) == 1
+    assert threads_for(minatar, CPU, seeds=2) == 3 and threads_for(minatar, CPU, seeds=8) == 3
+    assert threads_for(make_config("nature"), CPU, seeds=8) is None
+    assert threads_for(minatar.replace(cpu_threads=1), CPU, seeds=8) == 1  # the setting still wins
+    assert threads_for(minatar, CUDA, seeds=8) is None
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    assert threads_for(minatar, CPU, seeds=8) is None  # and so does the user's OMP_NUM_THREADS
 
 
 def test_the_context_sets_the_count_and_gives_the_callers_back(two_threads):
@@ -130,3 +143,26 @@ def test_training_on_the_cpu_keeps_freed_memory(two_threads, monkeypatch):
     with cpu_setup(make_config("nature"), CPU):
         pass
     assert calls == [1]
+
+
+def test_a_minatar_batch_trains_on_torchs_default_count_and_says_so(two_threads, tmp_path, monkeypatch):
+    pytest.importorskip("minatar", reason="minatar is installed by `make test` (the test extra)")
+    from atari_dqn.runs.train import Trainer
+
+    monkeypatch.setattr(cpu, "TORCH_DEFAULT_THREADS", 3)
+    config = make_config("minatar-dqn", dict(total_frames=400, replay_start_steps=100, batch_size=8,
+                                             eval_period_frames=0, heldout_states=16, replay_capacity_steps=1_000,
+                                             checkpoint_period_frames=10**9))
+    seen = []
+    learn = Trainer._learned
+
+    def spy(self, *args, **kwargs):
+        seen.append(torch.get_num_threads())
+        return learn(self, *args, **kwargs)
+
+    monkeypatch.setattr(Trainer, "_learned", spy)
+    lines = []
+    train_seeds(config, [0, 1], tmp_path, device="cpu", progress=False, tensorboard=False, log=lines.append)
+    assert seen and set(seen) == {3}
+    assert "on cpu (3 threads), 1 env" in lines[0] and "2 seeds as one batch" in lines[0]
+    assert torch.get_num_threads() == 2

@@ -207,8 +207,9 @@ class Config:
                           choices=("auto", "on", "off"))
     cuda_graphs: bool = _f(True, "on a CUDA device, replay each update as one captured CUDA graph (not for noisy "
                                  "networks or IQN, whose updates draw random numbers)")
-    cpu_threads: int = _f(0, "threads torch trains with on the CPU: 0 (auto) is 1 for MinAtar's small networks, "
-                             "where a second thread slows them, else OMP_NUM_THREADS if set, else every core",
+    cpu_threads: int = _f(0, "threads torch trains with on the CPU: 0 (auto) is OMP_NUM_THREADS if set, else 1 "
+                             "for a run of MinAtar's small networks, which a second thread slows, else every core "
+                             "(a batch of MinAtar seeds too)",
                           min=0, max=1024)
 
     # Logging and checkpoints.

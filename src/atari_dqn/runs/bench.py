@@ -35,6 +35,7 @@ from atari_dqn.envs.ale import make_env
 from atari_dqn.learning.agent import Agent
 from atari_dqn.learning.replay import ReplayMemory
 from atari_dqn.learning.samplers import PrioritizedSampler
+from atari_dqn.runs.cpu import cpu_setup
 
 BENCH_BATCH = 32
 
@@ -370,8 +371,10 @@ def run_seeds_bench(preset: str, game: str | None, counts: list[int], *, device:
         say(f"  measuring a batch of {count}: its update, then its loop")
         stacked = StackedAgents([Agent(num_actions, config.replace(seed=s), device) for s in range(count)])
         chosen = batches[:count]
-        per_seed_updates = _rate(lambda: (stacked.learn(chosen), 1)[1], seconds, sync=sync)
-        frames = batch_train_steps_per_s(config, count, device, seconds) * config.action_repeat_frames
+        with cpu_setup(config, device, seeds=count):  # the threads a batch of `count` trains with
+            report[f"seeds_{count}_torch_threads"] = torch.get_num_threads()
+            per_seed_updates = _rate(lambda: (stacked.learn(chosen), 1)[1], seconds, sync=sync)
+            frames = batch_train_steps_per_s(config, count, device, seconds) * config.action_repeat_frames
         report[f"seeds_{count}_updates_per_s_per_seed"] = per_seed_updates
         report[f"seeds_{count}_update_over_single"] = per_seed_updates * count / report["single_updates_per_s"]
         report[f"seeds_{count}_train_frames_per_s_per_seed"] = frames

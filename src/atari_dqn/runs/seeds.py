@@ -125,7 +125,7 @@ class SeedBatch:
     def run(self, until_steps: int | None = None) -> list[TrainResult]:
         """Train every seed until `total_frames` (or `until_steps` agent steps, or a stop signal)."""
         try:
-            with cpu_setup(self.trainers[0].config, self.trainers[0].device):
+            with cpu_setup(self.trainers[0].config, self.trainers[0].device, seeds=len(self.trainers)):
                 return self._run(until_steps)
         except OSError as e:
             raise checkpoint.write_failed(self.trainers[0].run_dir, e.filename or "a file of the run", e) from None

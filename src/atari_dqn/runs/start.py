@@ -123,7 +123,7 @@ def train_seeds(config: Config, seeds: list[int], parent: str | Path | None = No
             locks.enter_context(RunLock(run_dir))
         for run_dir in run_dirs:
             _clear_for_training(run_dir, force)
-        log(start_line(config, device, run_dirs[0]).replace(
+        log(start_line(config, device, run_dirs[0], len(seeds)).replace(
             f"run directory {run_dirs[0]}",
             f"{len(seeds)} seeds as one batch ({', '.join(map(str, seeds))}), run directories "
             f"{run_dirs[0].parent / run_dirs[0].name.rsplit('-seed', 1)[0]}-seed{{{','.join(map(str, seeds))}}}"))
@@ -157,8 +157,9 @@ def loop_class(config: Config) -> type[Trainer] | type[RolloutTrainer]:
     return RolloutTrainer if config.algorithm == "pqn" else Trainer
 
 
-def start_line(config: Config, device: torch.device, run_dir: Path) -> str:
-    """What a new run says first: game, preset, length in both units, device, replay memory size."""
+def start_line(config: Config, device: torch.device, run_dir: Path, seeds: int = 1) -> str:
+    """What a new run (or each of a batch of `seeds`) says first: game, preset, length in both units,
+    device and threads, replay memory size."""
     from atari_dqn.envs.games import display_name
     from atari_dqn.learning.replay import memory_bytes
 
@@ -179,7 +180,7 @@ def start_line(config: Config, device: torch.device, run_dir: Path) -> str:
         memory = f"replay memory {config.replay_capacity_steps:,} transitions ({gigabytes:.2f} GB)"
     threads = ""
     if device.type == "cpu":
-        count = thread_count(config, device)
+        count = thread_count(config, device, seeds)
         threads = f" ({count} thread{'s' if count != 1 else ''})"
     return (f"training {display_name(config.game)} ({config.preset} agent, {config.protocol} protocol) for "
             f"{frames:,} frames{rounded} ({frames // config.action_repeat_frames:,} agent steps) "
