@@ -62,14 +62,15 @@ def test_the_context_sets_the_count_and_gives_the_callers_back(two_threads):
     assert torch.get_num_threads() == 2
 
 
-def test_a_minatar_run_trains_on_one_thread_and_says_so(two_threads, tmp_path, monkeypatch):
-    pytest.importorskip("minatar", reason="minatar is installed by `make test` (the test extra)")
+TINY_MINATAR = dict(total_frames=400, replay_start_steps=100, batch_size=8, eval_period_frames=0, heldout_states=16,
+                    replay_capacity_steps=1_000, checkpoint_period_frames=10**9)
+
+
+def _threads_of_updates(monkeypatch) -> list[int]:
+    """The thread count torch has at each update the training loop makes (filled as it trains)."""
     from atari_dqn.runs.train import Trainer
 
-    config = make_config("minatar-dqn", dict(total_frames=400, replay_start_steps=100, batch_size=8,
-                                             eval_period_frames=0, heldout_states=16, replay_capacity_steps=1_000,
-                                             checkpoint_period_frames=10**9))
-    seen = []
+    seen: list[int] = []
     learn = Trainer._learned
 
     def spy(self, *args, **kwargs):
@@ -77,6 +78,13 @@ def test_a_minatar_run_trains_on_one_thread_and_says_so(two_threads, tmp_path, m
         return learn(self, *args, **kwargs)
 
     monkeypatch.setattr(Trainer, "_learned", spy)
+    return seen
+
+
+def test_a_minatar_run_trains_on_one_thread_and_says_so(two_threads, tmp_path, monkeypatch):
+    pytest.importorskip("minatar", reason="minatar is installed by `make test` (the test extra)")
+    config = make_config("minatar-dqn", TINY_MINATAR)
+    seen = _threads_of_updates(monkeypatch)
     lines = []
     train(config, tmp_path / "run", device="cpu", progress=False, tensorboard=False, log=lines.append)
     assert seen and set(seen) == {1}
@@ -147,20 +155,9 @@ def test_training_on_the_cpu_keeps_freed_memory(two_threads, monkeypatch):
 
 def test_a_minatar_batch_trains_on_torchs_default_count_and_says_so(two_threads, tmp_path, monkeypatch):
     pytest.importorskip("minatar", reason="minatar is installed by `make test` (the test extra)")
-    from atari_dqn.runs.train import Trainer
-
     monkeypatch.setattr(cpu, "TORCH_DEFAULT_THREADS", 3)
-    config = make_config("minatar-dqn", dict(total_frames=400, replay_start_steps=100, batch_size=8,
-                                             eval_period_frames=0, heldout_states=16, replay_capacity_steps=1_000,
-                                             checkpoint_period_frames=10**9))
-    seen = []
-    learn = Trainer._learned
-
-    def spy(self, *args, **kwargs):
-        seen.append(torch.get_num_threads())
-        return learn(self, *args, **kwargs)
-
-    monkeypatch.setattr(Trainer, "_learned", spy)
+    config = make_config("minatar-dqn", TINY_MINATAR)
+    seen = _threads_of_updates(monkeypatch)
     lines = []
     train_seeds(config, [0, 1], tmp_path, device="cpu", progress=False, tensorboard=False, log=lines.append)
     assert seen and set(seen) == {3}
