@@ -11,7 +11,9 @@ after some 150 updates a greedy action flips and the run takes another path (AVX
 AVX2: relative difference at most 2.4e-7 in the first 150 updates, 1.8e-3 by update 200). So the
 float32 record is checked over its first 150 updates only, and the whole run, weights included,
 against `pinned_dqn_float64.json`: the same run in float64, which AVX2 and AVX-512 kernels give
-bit for bit alike (written from code that reproduced the float32 record exactly).
+bit for bit alike and SSE kernels (`MKL_ENABLE_INSTRUCTIONS=SSE4_2 ATEN_CPU_CAPABILITY=default
+ONEDNN_MAX_CPU_ISA=SSE41`) to 2.4e-15 relative (written from code that reproduced the float32
+record exactly).
 
 Regenerated once for rounding alone (atari-dqn 0.3, the speed issue): the fused RMSProp kernel
 takes IEEE square roots where torch's vectorized sqrt is off by an ulp, and the CPU convolutions
