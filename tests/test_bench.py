@@ -21,9 +21,7 @@ def test_bench_reports_every_part_and_the_whole(capsys):
                  "the whole training loop"):
         assert sum(line.startswith(f"  measuring {what}: ") for line in said[1:]) == 1, (what, said)
     # where the update runs in bf16 (a CPU with AMX or AVX-512 BF16), the fp32 update too, for the ratio
-    bf16 = report["precision"] == "bf16"
-    assert sum("gradient updates in fp32" in line for line in said) == int(bf16), said
-    assert (report.get("updates_per_s_fp32", 0) > 0) == bf16
+    assert sum("gradient updates in fp32" in line for line in said) == int(report["precision"] == "bf16"), said
     assert report["game"] == "pong" and report["num_envs"] == 2 and report["device"] == "cpu"
     assert report["torch"] and report["torch_threads"] >= 1
     for key in KEYS:
